@@ -48,3 +48,17 @@ def start_policy_sim(env: dict[str, str], port: int | None = None) -> tuple[Proc
     url = f"http://127.0.0.1:{port}"
     proc.wait_healthy(f"{url}/health")
     return proc, url
+
+
+def start_worker(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
+    """An orchestrator worker; `env` needs REDIS_URL, POLICY_URL and SEARCH_URL."""
+    port = port or free_port()
+    proc = Process(
+        "orchestrator",
+        [sys.executable, "-m", "hypereyes_orchestrator", "--port", str(port)],
+        env=env,
+        cwd=ROOT,
+    )
+    url = f"http://127.0.0.1:{port}"
+    proc.wait_healthy(f"{url}/readyz")
+    return proc, url

@@ -1,6 +1,7 @@
 """The ReAct loop end to end: real policy-sim and search-adapter processes on a real Redis,
 the engine in-process (the durable worker that will host it is not built yet)."""
 
+import asyncio
 import json
 import re
 from collections.abc import AsyncIterator, Iterator
@@ -36,6 +37,12 @@ def heuristic_sim() -> Iterator[str]:
     proc, url = start_policy_sim({})
     yield f"{url}/v1"
     proc.stop()
+
+
+def _set_event() -> asyncio.Event:
+    event = asyncio.Event()
+    event.set()
+    return event
 
 
 def script_sim(tmp_path: Path, turns: list[str], question: str) -> tuple[Process, str]:
@@ -194,7 +201,7 @@ async def test_unknown_tools_and_image_ids_are_observations_not_crashes(
 async def test_policy_unavailable_and_cancellation(engine_for: Any, heuristic_sim: str) -> None:
     down = await engine_for(f"http://127.0.0.1:{free_port()}/v1", retries=1).run("Q?", [])
     assert down.status == "failed" and down.error is not None and "unreachable" in down.error
-    cancelled = await engine_for(heuristic_sim).run("Q?", [], cancelled=lambda: True)
+    cancelled = await engine_for(heuristic_sim).run("Q?", [], cancel=_set_event())
     assert cancelled.status == "cancelled" and cancelled.trajectory == []
 
 

@@ -1,6 +1,7 @@
-"""A run's options and its result, with the full trajectory."""
+"""What the orchestrator's API speaks: a run's request and options, its events, its state
+and its result with the full trajectory."""
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, computed_field
 
@@ -8,6 +9,17 @@ from hypereyes.protocol.observations import ProfileName
 from hypereyes.protocol.prompts import SystemPrompt
 
 RunStatus = Literal["completed", "budget_exhausted", "failed", "cancelled", "timeout"]
+FINAL_STATUSES: frozenset[str] = frozenset(get_args(RunStatus))
+EventType = Literal[
+    "run.started",
+    "turn.started",
+    "model.output",
+    "tool.started",
+    "tool.finished",
+    "answer",
+    "error",
+    "run.finished",
+]
 
 
 class RunOptions(BaseModel):
@@ -78,6 +90,8 @@ class TurnRecord(BaseModel):
 
 class Latency(BaseModel):
     total_ms: float
+    """Queue wait plus run time."""
+    queue_ms: float = 0.0
     policy_ms: float
     tools_ms: float
     overhead_ms: float
@@ -98,3 +112,38 @@ class RunResult(BaseModel):
     trajectory: list[TurnRecord]
     messages: list[dict[str, Any]] = Field(exclude=True, default_factory=list)
     """The conversation as sent to the policy (images as data URLs); not serialised."""
+
+
+class RunRequest(BaseModel):
+    """What a submitted run asks; its images are in the image store, by sha256."""
+
+    question: Annotated[str, Field(min_length=1)]
+    images: list[Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]] = Field(default_factory=list)
+    options: RunOptions = Field(default_factory=RunOptions)
+    metadata: dict[str, str] = Field(default_factory=dict)
+    """The submitter's own tags (a key id, a session id), returned with the run's state."""
+
+
+class RunEvent(BaseModel):
+    id: str
+    """The event's stream id: read on from it to continue where a reader left off."""
+    type: EventType
+    data: dict[str, Any]
+
+
+class RunInfo(BaseModel):
+    """A run as a client sees it: queued, running, or finished with its result."""
+
+    id: str
+    status: Literal["queued", "running"] | RunStatus
+    request: RunRequest
+    attempts: int
+    """Deliveries to a worker: more than one means a worker died or handed it over."""
+    turns: int
+    """Turns done, as of the last checkpoint (or the end)."""
+    created_at: float
+    started_at: float | None = None
+    finished_at: float | None = None
+    """Unix times (seconds) by the Redis server's clock."""
+    cancel_requested: bool = False
+    result: RunResult | None = None

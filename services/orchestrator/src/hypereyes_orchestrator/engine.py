@@ -5,25 +5,36 @@ Messages are append-only, so vLLM's prefix cache is reused turn after turn. Budg
 PROTOCOL.md's: the observation carries the "1 call left" and "no calls left" hints, a
 malformed turn gets one repair message (a second one fails the run), and a tool call made
 with no calls left ends the run as `budget_exhausted`.
+
+A run is resumable: after every turn its `RunState` goes to `RunHooks.checkpoint`, and
+`Engine.resume` goes on from such a state with the next turn.
 """
 
 import asyncio
+import contextlib
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Coroutine, Sequence
 from typing import Any
 
 from opentelemetry import trace
 
-from hypereyes.images import ImageError, decode_image
+from hypereyes.images import ImageError, content_hash, decode_image
 from hypereyes.protocol import observations as obs
-from hypereyes.protocol.actions import parse_turn
-from hypereyes.protocol.prompts import system_prompt
+from hypereyes.protocol.actions import ToolCall, parse_turn
 from hypereyes_orchestrator import metrics
-from hypereyes_orchestrator.api import Latency, RunOptions, RunResult, RunStatus, TurnRecord, Usage
-from hypereyes_orchestrator.images import image_part
+from hypereyes_orchestrator.api import (
+    EventType,
+    Latency,
+    RunOptions,
+    RunResult,
+    RunStatus,
+    TurnRecord,
+)
+from hypereyes_orchestrator.conversation import Parts, after_turn, conversation, restore
 from hypereyes_orchestrator.policy import PolicyClient, PolicyError, PolicyUnavailable
-from hypereyes_orchestrator.tools import ImageRegistry, Round, run_round
+from hypereyes_orchestrator.state import RunState
+from hypereyes_orchestrator.tools import Round, run_round
 from hypereyes_search.client import SearchClient
 
 CONTEXT_RESERVE = 4096
@@ -32,28 +43,38 @@ _tracer = trace.get_tracer(__name__)
 log = logging.getLogger(__name__)
 
 
-class _Run:
-    """The state of one run: what a checkpoint will hold."""
+class RunAbandoned(Exception):
+    """Raised by hooks when the run is no longer this process's to finish: the engine
+    stops at once, with no result."""
 
-    def __init__(self, question: str, options: RunOptions) -> None:
-        self.question = question
-        self.options = options
-        self.profile = obs.PROFILES[options.profile]
+
+class RunHooks:
+    """What a hosted run does at each step. The defaults do nothing: an in-process run."""
+
+    async def event(self, kind: EventType, data: dict[str, Any]) -> None:
+        return None
+
+    async def checkpoint(self, state: RunState) -> None:
+        return None
+
+
+class _Run:
+    """A run in memory: its state and what is rebuilt from it."""
+
+    def __init__(self, state: RunState, hooks: RunHooks, cancel: asyncio.Event) -> None:
+        self.state = state
+        self.hooks = hooks
+        self.cancel = cancel
+        self.profile = obs.PROFILES[state.options.profile]
+        self.parts: Parts = {}
         self.messages: list[dict[str, Any]] = []
-        self.registry = ImageRegistry()
-        self.trajectory: list[TurnRecord] = []
-        self.usage = Usage()
-        self.tool_rounds = 0
-        self.invocations = 0
-        self.repaired = False
-        self.context_tokens = 0
-        """The conversation's length at the last turn: its prompt plus its completion."""
-        self.out_of_context = False
-        self.policy_s = 0.0
-        self.tools_s = 0.0
+        self.began = time.monotonic()
         self.status: RunStatus = "budget_exhausted"
         self.answer: str | None = None
         self.error: str | None = None
+
+    def elapsed(self) -> float:
+        return self.state.elapsed_s + time.monotonic() - self.began
 
 
 class Engine:
@@ -64,105 +85,172 @@ class Engine:
     async def run(
         self,
         question: str,
-        images: list[bytes],
+        images: Sequence[bytes],
         options: RunOptions | None = None,
         *,
-        cancelled: Callable[[], bool] = lambda: False,
+        cancel: asyncio.Event | None = None,
     ) -> RunResult:
-        run = _Run(question, options or RunOptions())
-        started = time.monotonic()
+        """One run from the start, in this process."""
+        state = RunState(
+            question=question,
+            images=[content_hash(data) for data in images],
+            options=options or RunOptions(),
+        )
+        return await self.resume(state, images, cancel=cancel)
+
+    async def resume(
+        self,
+        state: RunState,
+        images: Sequence[bytes],
+        *,
+        hooks: RunHooks | None = None,
+        cancel: asyncio.Event | None = None,
+    ) -> RunResult:
+        """Go on from `state` (a fresh one starts at the first turn) to the run's end.
+
+        `images` are the input images' bytes; setting `cancel` stops the run at once, and
+        the time already spent counts against the run's deadline.
+        """
+        run = _Run(state, hooks or RunHooks(), cancel or asyncio.Event())
         metrics.ACTIVE.inc()
         with _tracer.start_as_current_span(
             "invoke_agent hypereyes", attributes={"gen_ai.operation.name": "invoke_agent"}
         ) as span:
             try:
-                async with asyncio.timeout(run.options.timeout_s):
-                    await self._start(run, images)
-                    await self._loop(run, cancelled)
+                async with asyncio.timeout(max(0.0, state.options.timeout_s - state.elapsed_s)):
+                    await self._restore(run, images)
+                    await self._until_cancelled(run, self._loop(run))
             except TimeoutError:
-                run.status, run.error = "timeout", f"the run took over {run.options.timeout_s:g} s"
+                run.status = "timeout"
+                run.error = f"the run took over {state.options.timeout_s:g} s"
             except (PolicyError, PolicyUnavailable) as exc:
                 run.status, run.error = "failed", str(exc)
             except ImageError as exc:
                 run.status, run.error = "failed", f"an input image can't be used: {exc}"
+            except RunAbandoned:
+                raise
             except Exception as exc:  # a bug: the run fails, its trajectory stands
                 log.exception("run failed unexpectedly")
                 run.status, run.error = "failed", f"internal error ({type(exc).__name__})"
             finally:
                 metrics.ACTIVE.dec()
             span.set_attribute("hypereyes.status", run.status)
-            span.set_attribute("hypereyes.tool_rounds", run.tool_rounds)
-        return self._result(run, time.monotonic() - started)
+            span.set_attribute("hypereyes.tool_rounds", state.tool_rounds)
+        if run.status in ("failed", "timeout"):
+            await run.hooks.event("error", {"status": run.status, "message": run.error})
+        return self._result(run)
 
-    async def _start(self, run: _Run, images: list[bytes]) -> None:
-        content: list[dict[str, Any]] = []
-        for data in images:
-            image = (await asyncio.to_thread(decode_image, data)).image
-            run.registry.add(image)
-            content.append(await asyncio.to_thread(image_part, image))
-            run.registry.attached += 1
-        content.append({"type": "text", "text": run.question})
-        run.messages = [
-            {"role": "system", "content": system_prompt(run.options.system_prompt)},
-            {"role": "user", "content": content},
-        ]
+    async def _restore(self, run: _Run, images: Sequence[bytes]) -> None:
+        """Decode the inputs, recut the crops and rebuild the conversation so far."""
+        state, registry = run.state, run.state.registry
+        decoded = [(await asyncio.to_thread(decode_image, data)).image for data in images]
+        if registry.issued == 0:  # a fresh run: the inputs are img_0…
+            registry.issued = registry.attached = len(decoded)
+        run.parts = await asyncio.to_thread(restore, state, decoded)
+        run.messages = conversation(state, run.parts)
 
-    async def _loop(self, run: _Run, cancelled: Callable[[], bool]) -> None:
-        options = run.options
-        for index in range(options.max_turns):
-            if cancelled():
-                run.status, run.error = "cancelled", "cancelled by the client"
-                return
-            asked = time.monotonic()
-            try:
-                completion = await self._policy.complete(run.messages, options)
-            finally:  # an interrupted call's time is policy time too
-                policy_s = time.monotonic() - asked
-                run.policy_s += policy_s
-            metrics.POLICY_LATENCY.observe(policy_s)
-            run.usage.prompt_tokens += completion.prompt_tokens
-            run.usage.completion_tokens += completion.completion_tokens
-            run.context_tokens = completion.prompt_tokens + completion.completion_tokens
-            run.messages.append({"role": "assistant", "content": completion.text})
-            turn = parse_turn(completion.text)
-            record = TurnRecord(
-                index=index,
-                raw=completion.text,
-                kind=turn.kind,
-                problems=list(turn.problems),
-                prompt_tokens=completion.prompt_tokens,
-                completion_tokens=completion.completion_tokens,
-                finish_reason=completion.finish_reason,
-                policy_ms=round(policy_s * 1000, 3),
-            )
-            run.trajectory.append(record)
+    @staticmethod
+    async def _until_cancelled(run: _Run, loop: Coroutine[Any, Any, None]) -> None:
+        """Run the loop until it ends or `run.cancel` is set, whichever comes first."""
+        work = asyncio.ensure_future(loop)
+        stop = asyncio.ensure_future(run.cancel.wait())
+        try:
+            await asyncio.wait({work, stop}, return_when=asyncio.FIRST_COMPLETED)
+        finally:  # also when this task is cancelled itself (a deadline, a shutdown)
+            stop.cancel()
+            if not work.done():
+                work.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await work
+        if work.cancelled():
+            run.status, run.error = "cancelled", "cancelled by the client"
+            return
+        work.result()
+
+    async def _loop(self, run: _Run) -> None:
+        state, options = run.state, run.state.options
+        for index in range(len(state.trajectory), options.max_turns):
+            await run.hooks.event("turn.started", {"turn": index})
+            record, turn = await self._turn(run, index)
             if turn.kind == "answer":
                 run.status, run.answer = "completed", turn.answer
+                _keep(run, record)
+                await run.hooks.event("answer", {"turn": index, "answer": turn.answer})
                 return
             if turn.kind == "malformed":
-                if run.repaired:
+                if state.repaired:
                     run.status = "failed"
                     run.error = "two malformed turns: " + "; ".join(turn.problems)
+                    _keep(run, record)
                     return
-                run.repaired = True
+                state.repaired = True
                 record.observation = obs.repair(run.profile, turn.problems)
-                run.messages.append({"role": "user", "content": record.observation})
-                continue
-            last_turn = index >= options.max_turns - 1
-            if run.tool_rounds >= options.max_tool_calls or last_turn or run.out_of_context:
-                run.error = "the policy called a tool with no tool calls left"
-                return
-            await self._tool_round(run, turn.tool_calls, record, index)
+            else:
+                last_turn = index >= options.max_turns - 1
+                if state.tool_rounds >= options.max_tool_calls or last_turn or state.out_of_context:
+                    run.error = "the policy called a tool with no tool calls left"
+                    _keep(run, record)
+                    return
+                await self._tool_round(run, turn.tool_calls, record, index)
+            _keep(run, record)
+            state.elapsed_s = run.elapsed()
+            run.began = time.monotonic()
+            await run.hooks.checkpoint(state)
         run.error = f"no answer within {options.max_turns} turns"
 
-    async def _tool_round(self, run: _Run, calls: Any, record: TurnRecord, index: int) -> None:
-        options = run.options
-        run.tool_rounds += 1
+    async def _turn(self, run: _Run, index: int) -> tuple[TurnRecord, Any]:
+        """One policy call, parsed; its time counts as policy time even if interrupted."""
+        state = run.state
+        asked = time.monotonic()
+        try:
+            completion = await self._policy.complete(run.messages, state.options)
+        finally:
+            policy_s = time.monotonic() - asked
+            state.policy_s += policy_s
+        metrics.POLICY_LATENCY.observe(policy_s)
+        state.usage.prompt_tokens += completion.prompt_tokens
+        state.usage.completion_tokens += completion.completion_tokens
+        state.context_tokens = completion.prompt_tokens + completion.completion_tokens
+        turn = parse_turn(completion.text)
+        record = TurnRecord(
+            index=index,
+            raw=completion.text,
+            kind=turn.kind,
+            problems=list(turn.problems),
+            prompt_tokens=completion.prompt_tokens,
+            completion_tokens=completion.completion_tokens,
+            finish_reason=completion.finish_reason,
+            policy_ms=round(policy_s * 1000, 3),
+        )
+        await run.hooks.event(
+            "model.output",
+            {
+                "turn": index,
+                "text": completion.text,
+                "kind": turn.kind,
+                "problems": list(turn.problems),
+                "finish_reason": completion.finish_reason,
+                "prompt_tokens": completion.prompt_tokens,
+                "completion_tokens": completion.completion_tokens,
+            },
+        )
+        return record, turn
+
+    async def _tool_round(
+        self, run: _Run, calls: Sequence[ToolCall], record: TurnRecord, index: int
+    ) -> None:
+        state, options = run.state, run.state.options
+        state.tool_rounds += 1
+        for number, call in enumerate(calls):
+            await run.hooks.event(
+                "tool.started",
+                {"turn": index, "call": number, "name": call.name, "arguments": call.arguments},
+            )
         began = time.monotonic()
         try:
             done: Round = await run_round(
                 calls,
-                run.registry,
+                state.registry,
                 self._search,
                 profile=run.profile,
                 top_k=options.top_k,
@@ -170,49 +258,81 @@ class Engine:
             )
         finally:  # an interrupted round's time is tool time too
             tools_s = time.monotonic() - began
-            run.tools_s += tools_s
+            state.tools_s += tools_s
         metrics.TOOL_LATENCY.observe(tools_s)
-        run.invocations += done.invocations
+        state.invocations += done.invocations
         record.tools, record.tools_ms = done.tools, round(tools_s * 1000, 3)
-        calls_left = min(options.max_tool_calls - run.tool_rounds, options.max_turns - index - 2)
+        run.parts.update(done.attachments)
+        calls_left = min(options.max_tool_calls - state.tool_rounds, options.max_turns - index - 2)
         # Room for this observation (estimated from what the round adds) and one more turn?
-        if run.context_tokens + CONTEXT_RESERVE + options.max_tokens_per_turn > (
+        if state.context_tokens + CONTEXT_RESERVE + options.max_tokens_per_turn > (
             options.max_context_tokens
         ):
-            run.out_of_context, calls_left = True, 0
+            state.out_of_context, calls_left = True, 0
         if len(calls) == 1 and calls[0].name not in ("image_search", "text_search"):
             text = done.content  # PROTOCOL.md: an unknown tool's error has no wrapper
         else:
             text = obs.tool_response(
-                run.profile, done.content, question=run.question, calls_left=calls_left
+                run.profile, done.content, question=state.question, calls_left=calls_left
             )
-        record.observation, record.attached = text, done.attached_ids
-        run.messages.append(
-            {"role": "user", "content": [*done.attachments, {"type": "text", "text": text}]}
-        )
+        record.observation, record.attached = text, list(done.attachments)
+        for number, tool in enumerate(done.tools):
+            await run.hooks.event(
+                "tool.finished",
+                {"turn": index, "call": number, "name": tool.name, "ms": record.tools_ms}
+                | tool.model_dump(include={"searches", "content"}),
+            )
 
-    def _result(self, run: _Run, total_s: float) -> RunResult:
-        metrics.RUNS.labels(run.status).inc()
-        metrics.TOOL_ROUNDS.observe(run.tool_rounds)
-        metrics.TOOL_INVOCATIONS.observe(run.invocations)
-        metrics.PROMPT_TOKENS.observe(run.usage.prompt_tokens)
-        metrics.COMPLETION_TOKENS.observe(run.usage.completion_tokens)
-        metrics.RUN_DURATION.observe(total_s)
-        overhead_s = max(0.0, total_s - run.policy_s - run.tools_s)
-        return RunResult(
-            status=run.status,
+    @staticmethod
+    def _result(run: _Run) -> RunResult:
+        return result_of(
+            run.state,
+            run.status,
             answer=run.answer,
             error=run.error,
-            usage=run.usage,
-            tool_rounds=run.tool_rounds,
-            tool_invocations=run.invocations,
-            images=run.registry.attached,
-            latency_ms=Latency(
-                total_ms=round(total_s * 1000, 3),
-                policy_ms=round(run.policy_s * 1000, 3),
-                tools_ms=round(run.tools_s * 1000, 3),
-                overhead_ms=round(overhead_s * 1000, 3),
-            ),
-            trajectory=run.trajectory,
+            run_s=run.elapsed(),
             messages=run.messages,
         )
+
+
+def _keep(run: _Run, record: TurnRecord) -> None:
+    run.state.trajectory.append(record)
+    run.messages.extend(after_turn(record, run.parts))
+
+
+def result_of(
+    state: RunState,
+    status: RunStatus,
+    *,
+    answer: str | None = None,
+    error: str | None = None,
+    run_s: float | None = None,
+    messages: list[dict[str, Any]] | None = None,
+) -> RunResult:
+    """The result of the run in `state`, ended with `status`; counted in the run metrics."""
+    run_s = state.elapsed_s if run_s is None else run_s
+    metrics.RUNS.labels(status).inc()
+    metrics.TOOL_ROUNDS.observe(state.tool_rounds)
+    metrics.TOOL_INVOCATIONS.observe(state.invocations)
+    metrics.PROMPT_TOKENS.observe(state.usage.prompt_tokens)
+    metrics.COMPLETION_TOKENS.observe(state.usage.completion_tokens)
+    metrics.RUN_DURATION.observe(run_s)
+    overhead_s = max(0.0, run_s - state.policy_s - state.tools_s)
+    return RunResult(
+        status=status,
+        answer=answer,
+        error=error,
+        usage=state.usage,
+        tool_rounds=state.tool_rounds,
+        tool_invocations=state.invocations,
+        images=state.registry.attached,
+        latency_ms=Latency(
+            total_ms=round((state.queue_s + run_s) * 1000, 3),
+            queue_ms=round(state.queue_s * 1000, 3),
+            policy_ms=round(state.policy_s * 1000, 3),
+            tools_ms=round(state.tools_s * 1000, 3),
+            overhead_ms=round(overhead_s * 1000, 3),
+        ),
+        trajectory=state.trajectory,
+        messages=messages or [],
+    )

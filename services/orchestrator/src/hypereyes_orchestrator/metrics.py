@@ -36,3 +36,26 @@ TOOL_LATENCY = Histogram(
     "One tool round: crops, the batched search, rendering.",
     buckets=LATENCY_BUCKETS_S,
 )
+QUEUE_WAIT = Histogram(
+    "hypereyes_run_queue_wait_seconds",
+    "From submission to a worker's first start of the run.",
+    buckets=LATENCY_BUCKETS_S,
+)
+BACKLOG = Gauge(
+    "hypereyes_run_queue_backlog", "Runs submitted and not yet delivered to any worker."
+)
+PENDING = Gauge(
+    "hypereyes_run_queue_pending", "Runs delivered to a worker and not yet finished (all workers)."
+)
+RECLAIMED = Counter(
+    "hypereyes_runs_reclaimed_total", "Runs this worker took over from one that stopped renewing."
+)
+ABANDONED = Counter(
+    "hypereyes_runs_abandoned_total",
+    "Runs this worker stopped because another worker had taken them over.",
+)
+CHECKPOINT_BYTES = Histogram(
+    "hypereyes_run_checkpoint_bytes",
+    "Size of a run's checkpoint.",
+    buckets=(1e3, 4e3, 16e3, 64e3, 256e3, 1e6, 4e6),
+)

@@ -1,8 +1,8 @@
 """Configuration of the orchestrator (environment variables)."""
 
-from typing import Annotated
+from typing import Annotated, Self
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from hypereyes.settings import ServiceSettings
 
@@ -25,3 +25,38 @@ class OrchestratorSettings(ServiceSettings):
         0.5, description="First policy retry's backoff; doubles, with full jitter."
     )
     SEARCH_URL: str = Field("http://127.0.0.1:8090", description="The search adapter's URL.")
+    ORCH_CONCURRENCY: Annotated[int, Field(ge=1, le=1024)] = Field(
+        32, description="Runs one worker executes at once."
+    )
+    ORCH_VISIBILITY_TIMEOUT_S: Annotated[float, Field(ge=1)] = Field(
+        30.0,
+        description="A run whose worker stopped renewing it this long is reclaimed by another.",
+    )
+    ORCH_HEARTBEAT_S: Annotated[float, Field(gt=0)] = Field(
+        1.0,
+        description="How often a worker renews its runs, reads cancellations and reclaims "
+        "abandoned runs; under a third of the visibility timeout.",
+    )
+    ORCH_MAX_ATTEMPTS: Annotated[int, Field(ge=1, le=100)] = Field(
+        3, description="Deliveries of a run before it fails as one no worker can finish."
+    )
+    ORCH_RUN_TTL_S: Annotated[int, Field(ge=60)] = Field(
+        86_400, description="How long a run, its events and its images are kept."
+    )
+    ORCH_DRAIN_TIMEOUT_S: Annotated[float, Field(ge=0)] = Field(
+        30.0,
+        description="On shutdown, how long running runs may finish before they are handed "
+        "to another worker.",
+    )
+    ORCH_WORKER_NAME: str | None = Field(
+        None, description="This worker's consumer name (default: host, pid and a random tag)."
+    )
+
+    @model_validator(mode="after")
+    def _heartbeat_within_timeout(self) -> Self:
+        if self.ORCH_HEARTBEAT_S * 3 > self.ORCH_VISIBILITY_TIMEOUT_S:
+            raise ValueError(
+                "ORCH_HEARTBEAT_S must be at most a third of ORCH_VISIBILITY_TIMEOUT_S, "
+                "or live runs would be reclaimed"
+            )
+        return self

@@ -9,7 +9,7 @@ rendered by the run's profile.
 import asyncio
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from opentelemetry import trace
@@ -19,7 +19,8 @@ from hypereyes.images import ImageError, crop_box, search_thumbnail
 from hypereyes.protocol import observations as obs
 from hypereyes.protocol.actions import ToolCall
 from hypereyes_orchestrator.api import SearchRecord, ToolRecord
-from hypereyes_orchestrator.images import image_part
+from hypereyes_orchestrator.conversation import Parts, image_part
+from hypereyes_orchestrator.state import Crop, ImageRegistry
 from hypereyes_search.api import Entry, EntryResult
 from hypereyes_search.client import SearchClient, SearchClientError, image_bytes, text
 
@@ -33,28 +34,11 @@ _tracer = trace.get_tracer(__name__)
 
 
 @dataclass
-class ImageRegistry:
-    """`img_0…`: the run's images at full resolution, and how many are attached."""
-
-    images: dict[str, Image.Image] = field(default_factory=dict)
-    issued: int = 0
-    """Ids handed out: a box that fails to crop takes one too."""
-    attached: int = 0
-
-    def add(self, image: Image.Image | None) -> str:
-        image_id = f"img_{self.issued}"
-        self.issued += 1
-        if image is not None:
-            self.images[image_id] = image
-        return image_id
-
-
-@dataclass
 class Round:
     content: str
     """The text of the observation (before the question and hint are added)."""
-    attachments: list[dict[str, Any]]
-    attached_ids: list[str]
+    attachments: Parts
+    """The crops attached to the observation, in order."""
     tools: list[ToolRecord]
     invocations: int
 
@@ -80,7 +64,7 @@ async def run_round(
 ) -> Round:
     searches: list[_Search] = []
     plans: list[Any] = []
-    attachments: list[tuple[str, dict[str, Any]]] = []
+    attachments: Parts = {}
     for index, call in enumerate(calls):
         plans.append(
             await _plan(
@@ -108,8 +92,7 @@ async def run_round(
     searched = sum(s.send for s in searches)
     return Round(
         "\n".join(pieces),
-        attachments=[part for _, part in attachments],
-        attached_ids=[image_id for image_id, _ in attachments],
+        attachments=attachments,
         tools=records,
         invocations=searched,
     )
@@ -121,7 +104,7 @@ async def _plan(
     *,
     registry: ImageRegistry,
     searches: list[_Search],
-    attachments: list[tuple[str, dict[str, Any]]],
+    attachments: Parts,
     max_images: int,
 ) -> Any:
     """What to search for one call; returns what rendering needs besides the results."""
@@ -139,34 +122,37 @@ async def _plan(
     if call.name != "image_search":
         return None
     image_id = call.arguments.get("image_id")
-    if not isinstance(image_id, str) or image_id not in registry.images:
+    image = registry.get(image_id) if isinstance(image_id, str) else None
+    if image is None:
         return ("invalid", str(image_id))
-    image = registry.images[image_id]
     area = call.arguments.get("area")
     if area is None:
         thumb = await asyncio.to_thread(search_thumbnail, image)
-        searches.append(_Search(index, image_id, image_bytes(thumb)))
+        searches.append(_Search(index, str(image_id), image_bytes(thumb)))
         return ("whole", image_id)
     boxes = area if isinstance(area, list) else []
     regions: list[tuple[str, bool]] = []
     not_attached: list[str] = []
     for number, box in enumerate(boxes):
         crop = await asyncio.to_thread(_crop, image, box) if number < MAX_REGIONS_PER_CALL else None
-        new_id = registry.add(crop[0] if crop else None)
-        regions.append((new_id, crop is not None))
         if crop is None:
+            regions.append((registry.add(None), False))
             continue
-        searches.append(_Search(index, new_id, image_bytes(crop[1])))
+        cut, thumbnail, numbers = crop
+        new_id = registry.add(cut, Crop(parent=image_id, box=numbers))
+        regions.append((new_id, True))
+        searches.append(_Search(index, new_id, image_bytes(thumbnail)))
         if registry.attached < max_images:
-            attachments.append((new_id, await asyncio.to_thread(image_part, crop[0])))
+            attachments[new_id] = await asyncio.to_thread(image_part, cut)
             registry.attached += 1
         else:
             not_attached.append(new_id)
     return ("regions", regions, not_attached)
 
 
-def _crop(image: Image.Image, box: object) -> tuple[Image.Image, bytes] | None:
-    """The crop and its search thumbnail; None for a box that fails (it keeps its id)."""
+def _crop(image: Image.Image, box: object) -> tuple[Image.Image, bytes, list[float]] | None:
+    """The crop, its search thumbnail and its box; None for a box that fails (it keeps its
+    id)."""
     if not isinstance(box, list) or any(isinstance(v, bool) for v in box):
         return None
     try:
@@ -176,7 +162,7 @@ def _crop(image: Image.Image, box: object) -> tuple[Image.Image, bytes] | None:
         crop = crop_box(image, numbers)
     except (ImageError, TypeError, ValueError, OverflowError):
         return None
-    return crop, search_thumbnail(crop)
+    return crop, search_thumbnail(crop), numbers
 
 
 async def _search_all(search: SearchClient, searches: list[_Search], top_k: int) -> None:

@@ -1,0 +1,63 @@
+"""Runs as supervised fine-tuning data: one chat-format JSONL record per run.
+
+A record is `{"id", "messages", "metadata"}`: `messages` is the conversation the policy
+saw, in the OpenAI chat format (system prompt; user turns with `image_url` parts as data
+URLs and the observation text; assistant turns exactly as generated, tags included), so
+SFT tools that read OpenAI-style messages (TRL, LLaMA-Factory, ms-swift) take it as is;
+`metadata` says how the run ended, so a dataset can keep only completed runs.
+"""
+
+import asyncio
+from typing import Any
+
+from redis.asyncio import Redis
+
+from hypereyes.images import decode_image
+from hypereyes.imagestore import ImageStore
+from hypereyes_orchestrator.api import RunResult
+from hypereyes_orchestrator.conversation import conversation, restore
+from hypereyes_orchestrator.state import RunState
+from hypereyes_orchestrator.store import run_key
+
+
+class ExportError(Exception):
+    """A run that can't be exported, and why."""
+
+
+def sft_record(run_id: str, messages: list[dict[str, Any]], result: RunResult) -> dict[str, Any]:
+    return {
+        "id": run_id,
+        "messages": [_openai(message) for message in messages],
+        "metadata": result.model_dump(
+            mode="json", include={"status", "answer", "usage", "tool_rounds", "tool_invocations"}
+        ),
+    }
+
+
+async def export_run(redis: "Redis", run_id: str) -> dict[str, Any]:
+    """The SFT record of a finished run, rebuilt from its final state and stored images."""
+    state_json, result_json = await redis.hmget(run_key(run_id), ["state", "result"])
+    if result_json is None:
+        raise ExportError(f"{run_id}: no such finished run (unknown, running or expired)")
+    if state_json is None:
+        raise ExportError(f"{run_id}: the run ended before its first turn")
+    state = RunState.model_validate_json(state_json)
+    store = ImageStore(redis, ttl_s=1)
+    images = []
+    for sha in state.images:
+        data = await store.get(sha)
+        if data is None:
+            raise ExportError(f"{run_id}: an input image has expired from the image store")
+        images.append((await asyncio.to_thread(decode_image, data)).image)
+    parts = await asyncio.to_thread(restore, state, images)
+    messages = conversation(state, parts)
+    return sft_record(run_id, messages, RunResult.model_validate_json(result_json))
+
+
+def _openai(message: dict[str, Any]) -> dict[str, Any]:
+    """Drop the vLLM-only `uuid` of image parts: plain OpenAI chat format."""
+    content = message["content"]
+    if isinstance(content, str):
+        return message
+    parts = [{k: v for k, v in part.items() if k != "uuid"} for part in content]
+    return {**message, "content": parts}
