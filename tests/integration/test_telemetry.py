@@ -1,4 +1,5 @@
-"""Spans of the search adapter, caught with the OpenTelemetry SDK's in-memory exporter."""
+"""Spans of the search adapter and the orchestrator worker, caught with the OpenTelemetry
+SDK's in-memory exporter."""
 
 from collections.abc import AsyncIterator, Sequence
 
@@ -8,11 +9,17 @@ from opentelemetry import propagate, trace
 from opentelemetry.sdk.trace import ReadableSpan
 from opentelemetry.sdk.trace.export import SimpleSpanProcessor
 from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanExporter
+from redis.asyncio import Redis
 
+from demo.mosaics import HERE, MOSAICS
 from hypereyes.telemetry import setup_tracing
+from hypereyes_orchestrator.app import create_app as worker_app
+from hypereyes_orchestrator.client import OrchestratorClient
+from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_search.app import create_app
 from hypereyes_search.settings import SearchSettings
 from tests.conftest import FAKE_SERPAPI_KEY
+from tests.procs import start_policy_sim, start_search_adapter
 
 EXPORTER = InMemorySpanExporter()
 
@@ -75,3 +82,44 @@ async def test_a_batch_continues_the_callers_trace_with_a_span_per_upstream_requ
         assert "api_key" not in str(span.attributes) and FAKE_SERPAPI_KEY not in str(
             span.attributes
         )
+
+
+async def test_a_runs_spans_continue_the_submitters_trace_through_the_stream(
+    redis_url: str, redis_sync: object
+) -> None:
+    """The worker runs in this process (for the in-memory exporter); policy-sim and the
+    search adapter are real processes. The trace context travels in the stream entry."""
+    sim, sim_url = start_policy_sim({})
+    adapter, adapter_url = start_search_adapter({"REDIS_URL": redis_url})
+    settings = OrchestratorSettings(
+        REDIS_URL=redis_url, POLICY_URL=f"{sim_url}/v1", SEARCH_URL=adapter_url
+    )
+    app = worker_app(settings)
+    connection = Redis.from_url(redis_url)
+    try:
+        async with app.router.lifespan_context(app):
+            EXPORTER.clear()
+            with trace.get_tracer("test").start_as_current_span("gateway request") as caller:
+                run_id = await OrchestratorClient(connection).submit(
+                    MOSAICS[0].question, [(HERE / MOSAICS[0].file).read_bytes()]
+                )
+            result = await OrchestratorClient(connection).wait(run_id)
+    finally:
+        await connection.aclose()
+        sim.stop()
+        adapter.stop()
+    assert result.status == "completed"
+    spans = EXPORTER.get_finished_spans()
+    agent = next(s for s in spans if s.name == "invoke_agent hypereyes")
+    assert agent.context.trace_id == caller.get_span_context().trace_id
+    assert agent.parent is not None and agent.parent.span_id == caller.get_span_context().span_id
+    chats = [s for s in spans if s.name == "chat hypereyes-policy-sim"]
+    tools = [s for s in spans if s.name.startswith("execute_tool ")]
+    assert len(chats) == 3 and [s.name for s in tools] == [
+        "execute_tool image_search",
+        "execute_tool text_search",
+    ]
+    for span in chats + tools:
+        assert agent.context.span_id in ancestors(span, spans)
+    assert all(int(str((s.attributes or {})["gen_ai.usage.input_tokens"])) > 0 for s in chats)
+    assert (tools[0].attributes or {})["hypereyes.invocations"] == 2

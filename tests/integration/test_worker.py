@@ -1,6 +1,7 @@
 """Durable runs: real worker processes on a real Redis, with the search adapter on the demo
 corpus and policy-sim, driven through `hypereyes_orchestrator.client`."""
 
+import asyncio
 import json
 from collections.abc import AsyncIterator, Callable, Iterator
 
@@ -10,10 +11,13 @@ import redis
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
+from hypereyes.images import content_hash
+from hypereyes.imagestore import ImageStore
 from hypereyes.supervisor import Process
 from hypereyes_orchestrator.api import RunEvent
-from hypereyes_orchestrator.client import OrchestratorClient
+from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.export import export_run
+from hypereyes_orchestrator.store import run_key
 from tests.procs import start_policy_sim, start_search_adapter, start_worker
 from tests.waits import eventually
 
@@ -177,3 +181,117 @@ async def test_a_killed_workers_run_is_resumed_by_another_without_losing_a_turn(
         "user",
     ] * 3 + ["assistant"]
     assert all("uuid" not in part for m in resumed["messages"][1:2] for part in m["content"])
+
+
+async def test_a_running_run_is_cancelled_mid_turn(
+    client: OrchestratorClient, workers: WorkerFactory, slow_script_sim: str
+) -> None:
+    workers(slow_script_sim)
+    run_id = await client.submit(QUESTION, [image()])
+    await turns_done(client, run_id, 1)
+    assert (await client.cancel(run_id)).cancel_requested
+    result = await client.wait(run_id)
+    assert result.status == "cancelled" and result.error == "cancelled by the client"
+    assert 1 <= len(result.trajectory) < len(TURNS)
+    assert (await client.cancel(run_id)).status == "cancelled"  # a second cancel: no change
+
+
+async def test_a_queued_run_is_cancelled_at_once_and_never_started(
+    client: OrchestratorClient, workers: WorkerFactory, heuristic_sim: str
+) -> None:
+    queued = await client.submit(MOSAIC.question, [image()])  # no worker is running
+    info = await client.cancel(queued)
+    assert info.status == "cancelled" and info.result is not None
+    assert info.result.error == "cancelled before a worker started it"
+    assert [e.type for e in await collect(client, queued)] == ["run.finished"]
+    workers(heuristic_sim)
+    later = await client.submit(MOSAIC.question, [image()])
+    assert (await client.wait(later)).status == "completed"
+    assert (await client.get(queued)).attempts == 0  # the worker never saw it
+    with pytest.raises(RunNotFound):
+        await client.cancel("run_never_submitted")
+    with pytest.raises(RunNotFound):
+        await client.get("run_never_submitted")
+
+
+async def test_submitting_the_same_run_id_twice_queues_it_once(
+    client: OrchestratorClient, workers: WorkerFactory, heuristic_sim: str
+) -> None:
+    first = await client.submit(MOSAIC.question, [image()], run_id="run_retried")
+    again = await client.submit(MOSAIC.question, [image()], run_id="run_retried")
+    assert first == again == "run_retried"
+    assert (await client.backlog()).waiting == 1
+    with pytest.raises(ValueError, match="run id"):
+        await client.submit("Q?", run_id="no spaces allowed")
+
+
+async def test_a_worker_that_shuts_down_hands_its_run_to_another_at_once(
+    client: OrchestratorClient, workers: WorkerFactory, slow_script_sim: str
+) -> None:
+    slow_reclaim = {"ORCH_VISIBILITY_TIMEOUT_S": 120, "ORCH_DRAIN_TIMEOUT_S": 0}
+    first, _ = workers(slow_script_sim, **slow_reclaim)
+    run_id = await client.submit(QUESTION, [image()])
+    await turns_done(client, run_id, 1)
+    first.stop()  # SIGTERM: no time to drain, so it hands the run back
+    workers(slow_script_sim, **slow_reclaim)
+    # Without the hand-back the run would wait out the 120 s visibility timeout.
+    result = await asyncio.wait_for(client.wait(run_id), timeout=60)
+    assert result.status == "completed" and [t.raw for t in result.trajectory] == TURNS
+    assert (await client.get(run_id)).attempts == 2
+
+
+async def test_a_worker_runs_at_most_its_concurrency(
+    client: OrchestratorClient, workers: WorkerFactory, slow_script_sim: str
+) -> None:
+    workers(slow_script_sim, ORCH_CONCURRENCY=2)
+    ids = [await client.submit(QUESTION, [image()]) for _ in range(4)]
+    peak = 0
+
+    async def all_finished() -> bool:
+        nonlocal peak
+        infos = [await client.get(run_id) for run_id in ids]
+        peak = max(peak, sum(info.status == "running" for info in infos))
+        return all(info.result is not None for info in infos)
+
+    await eventually(all_finished, timeout_s=60, what="four runs")
+    assert peak == 2
+    assert [(await client.get(run_id)).status for run_id in ids] == ["completed"] * 4
+
+
+async def test_a_worker_that_lost_its_run_stops_and_the_run_is_finished_once(
+    client: OrchestratorClient, redis_async: Redis, workers: WorkerFactory, slow_script_sim: str
+) -> None:
+    _, url = workers(slow_script_sim)
+    run_id = await client.submit(QUESTION, [image()])
+    await turns_done(client, run_id, 1)
+    # As if the worker had stalled past the visibility timeout and another had taken over.
+    await redis_async.hset(run_key(run_id), "owner", "another-worker")
+    # It notices at its next renewal and stops; the run, renewed by nobody, is reclaimed
+    # after the timeout (by this same worker) and resumed from its checkpoint.
+    result = await client.wait(run_id)
+    assert result.status == "completed" and [t.raw for t in result.trajectory] == TURNS
+    assert (await client.get(run_id)).attempts == 2
+    metrics = httpx.get(f"{url}/metrics").text
+    assert "hypereyes_runs_abandoned_total 1.0" in metrics
+    assert "hypereyes_runs_reclaimed_total 1.0" in metrics
+
+
+async def test_runs_that_cannot_run_fail_with_a_reason(
+    client: OrchestratorClient, redis_async: Redis, workers: WorkerFactory, heuristic_sim: str
+) -> None:
+    poisoned = await client.submit(MOSAIC.question, [image()])
+    await redis_async.hset(run_key(poisoned), "attempts", 3)  # as if 3 workers died on it
+    orphan_bytes = image() + b"\0"  # another sha256
+    orphan = await client.submit(MOSAIC.question, [orphan_bytes])
+    await redis_async.delete(ImageStore.key(content_hash(orphan_bytes)))
+    broken = await client.submit("What is this?", [b"not an image"])
+    workers(heuristic_sim)
+    results = [await client.wait(run_id) for run_id in (poisoned, orphan, broken)]
+    assert [r.status for r in results] == ["failed"] * 3
+    assert results[0].error == "no worker finished the run in 3 attempts"
+    assert results[1].error is not None and "no longer in the image store" in results[1].error
+    assert results[2].error is not None and results[2].error.startswith(
+        "an input image can't be used"
+    )
+    errors = [e for e in await collect(client, broken) if e.type == "error"]
+    assert len(errors) == 1 and errors[0].data["status"] == "failed"

@@ -65,18 +65,33 @@ async def run_round(
     searches: list[_Search] = []
     plans: list[Any] = []
     attachments: Parts = {}
-    for index, call in enumerate(calls):
-        plans.append(
-            await _plan(
-                index,
-                call,
-                registry=registry,
-                searches=searches,
-                attachments=attachments,
-                max_images=max_images,
-            )
+    # One span per call; they overlap, as the calls do: all are searched in one batch.
+    spans = [
+        _tracer.start_span(
+            f"execute_tool {call.name}",
+            attributes={"gen_ai.operation.name": "execute_tool", "gen_ai.tool.name": call.name},
         )
-    await _search_all(search, searches, top_k)
+        for call in calls
+    ]
+    try:
+        for index, call in enumerate(calls):
+            plans.append(
+                await _plan(
+                    index,
+                    call,
+                    registry=registry,
+                    searches=searches,
+                    attachments=attachments,
+                    max_images=max_images,
+                )
+            )
+        await _search_all(search, searches, top_k)
+    finally:
+        for index, span in enumerate(spans):
+            mine = [s for s in searches if s.call == index]
+            span.set_attribute("hypereyes.invocations", sum(s.send for s in mine))
+            span.set_attribute("hypereyes.failed", sum(s.error is not None for s in mine))
+            span.end()
     pieces, records = [], []
     for index, (call, plan) in enumerate(zip(calls, plans, strict=True)):
         mine = [s for s in searches if s.call == index]
@@ -180,14 +195,7 @@ async def _search_all(search: SearchClient, searches: list[_Search], top_k: int)
             s.result = result
             s.error = result.error.message if result.error else None
 
-    with _tracer.start_as_current_span(
-        "execute_tool search",
-        attributes={
-            "gen_ai.operation.name": "execute_tool",
-            "hypereyes.invocations": len(sent),
-        },
-    ):
-        await asyncio.gather(*(one(chunk) for chunk in chunks))
+    await asyncio.gather(*(one(chunk) for chunk in chunks))
 
 
 def _results(s: _Search) -> obs.Results:
