@@ -1,6 +1,8 @@
 """`hypereyes up`, the command behind `make up`, as a user runs it."""
 
+import json
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -9,16 +11,20 @@ from pathlib import Path
 
 import httpx
 
-from hypereyes.supervisor import free_port, wait_until
+from hypereyes.supervisor import free_port, port_is_free, wait_until
 
 HYPEREYES = [sys.executable, "-m", "hypereyes.cli"]
+ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_up_serves_search_and_stops_cleanly_on_ctrl_c(redis_url: str, tmp_path: Path) -> None:
-    port, policy_port = free_port(), free_port()
+def test_up_serves_search_and_runs_and_stops_cleanly_on_ctrl_c(
+    redis_url: str, tmp_path: Path
+) -> None:
+    port, policy_port, worker_port = free_port(), free_port(), free_port()
     out = (tmp_path / "out.txt").open("w+")
+    ports = ["--search-port", str(port), "--policy-port", str(policy_port)]
     proc = subprocess.Popen(
-        [*HYPEREYES, "up", "--search-port", str(port), "--policy-port", str(policy_port)],
+        [*HYPEREYES, "up", *ports, "--worker-port", str(worker_port)],
         env={**os.environ, "REDIS_URL": redis_url},
         stdout=out,
         stderr=subprocess.STDOUT,
@@ -39,12 +45,26 @@ def test_up_serves_search_and_stops_cleanly_on_ctrl_c(redis_url: str, tmp_path: 
         body = {"entries": [{"text": "first woman to command a Space Shuttle"}], "top_k": 3}
         items = httpx.post(f"{url}/v1/search", json=body).json()["results"][0]["items"]
         assert items[0]["url"] == "https://en.wikipedia.org/wiki/Eileen_Collins"
+        assert f"orchestrator worker: http://127.0.0.1:{worker_port}" in printed
+        # The printed run example, as a user pastes it: through Redis to the worker.
+        example = printed.split("a run, through the worker:\n", 1)[1].split("\nCtrl-C")[0]
+        argv = shlex.split(example.replace("\\\n", " ").replace(".venv/bin/python", sys.executable))
+        submitted = subprocess.run(  # noqa: PLW1510 (the exit status is asserted)
+            argv,
+            env={**os.environ, "REDIS_URL": redis_url},
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=ROOT,
+        )
+        assert submitted.returncode == 0, submitted.stderr
+        assert json.loads(submitted.stdout)["status"] == "completed"
+        assert "run.started" in submitted.stderr and "run.finished" in submitted.stderr
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=30) == 0
-    for freed in (port, policy_port):  # the children are gone with it
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", freed))
+    for freed in (port, policy_port, worker_port):  # the children are gone with it
+        assert port_is_free("127.0.0.1", freed)
 
 
 def test_up_reports_a_taken_port(redis_url: str) -> None:

@@ -3,7 +3,11 @@ corpus and policy-sim, driven through `hypereyes_orchestrator.client`."""
 
 import asyncio
 import json
+import os
+import subprocess
+import sys
 from collections.abc import AsyncIterator, Callable, Iterator
+from pathlib import Path
 
 import httpx
 import pytest
@@ -59,6 +63,7 @@ def heuristic_sim() -> Iterator[str]:
     proc.stop()
 
 
+CLI = [sys.executable, "-m", "hypereyes_orchestrator.cli"]
 WorkerFactory = Callable[..., tuple[Process, str]]
 
 
@@ -107,6 +112,12 @@ async def turns_done(client: OrchestratorClient, run_id: str, n: int) -> None:
         return (await client.get(run_id)).turns >= n
 
     await eventually(done, timeout_s=30, what=f"{n} turns checkpointed")
+
+
+def run_cli(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(  # noqa: PLW1510 (callers assert the exit status)
+        [*CLI, *args], env=env, capture_output=True, text=True, timeout=60
+    )
 
 
 def image() -> bytes:
@@ -295,3 +306,50 @@ async def test_runs_that_cannot_run_fail_with_a_reason(
     )
     errors = [e for e in await collect(client, broken) if e.type == "error"]
     assert len(errors) == 1 and errors[0].data["status"] == "failed"
+
+
+async def test_finished_runs_export_as_chat_format_jsonl(
+    client: OrchestratorClient,
+    workers: WorkerFactory,
+    heuristic_sim: str,
+    redis_url: str,
+    adapter: str,
+    tmp_path: Path,
+) -> None:
+    workers(heuristic_sim)
+    run_id = await client.submit(MOSAIC.question, [image()])
+    result = await client.wait(run_id)
+    out = tmp_path / "sft.jsonl"
+    env = {**os.environ, "REDIS_URL": redis_url}
+    exported = await asyncio.to_thread(
+        run_cli, ["export", run_id, "run_unknown", "--out", str(out)], env
+    )
+    assert exported.returncode == 0, exported.stderr
+    assert "skipped run_unknown: no such finished run" in exported.stderr
+    assert "exported 1 of 2 runs" in exported.stderr
+    (record,) = [json.loads(line) for line in out.read_text().splitlines()]
+    assert record["id"] == run_id and record["metadata"]["status"] == "completed"
+    assistant = [m["content"] for m in record["messages"] if m["role"] == "assistant"]
+    assert assistant == [t.raw for t in result.trajectory]  # as generated, tags and all
+    user = record["messages"][1]["content"]
+    assert user[0]["type"] == "image_url" and user[0]["image_url"]["url"].startswith(
+        "data:image/png;base64,"
+    )
+    # The same run in-process (`cli run`, no worker) writes the same conversation.
+    local = tmp_path / "local.jsonl"
+    ran = await asyncio.to_thread(
+        run_cli,
+        [
+            "run",
+            "--image",
+            str(HERE / MOSAIC.file),
+            "--question",
+            MOSAIC.question,
+            "--sft",
+            str(local),
+        ],
+        {**env, "POLICY_URL": heuristic_sim, "SEARCH_URL": adapter},
+    )
+    assert ran.returncode == 0, ran.stderr
+    assert json.loads(ran.stdout)["status"] == "completed"
+    assert json.loads(local.read_text())["messages"] == record["messages"]

@@ -1,7 +1,7 @@
 """The `hypereyes` command. `hypereyes up` runs the stack on this machine, no Docker needed.
 
-Today the stack is Redis, the search adapter and policy-sim (unless POLICY_URL names a
-real vLLM); the orchestrator and the gateway join it as they land.
+Today the stack is Redis, the search adapter, policy-sim (unless POLICY_URL names a real
+vLLM) and one orchestrator worker; the gateway joins it when it lands.
 """
 
 import argparse
@@ -39,10 +39,14 @@ def _redis(url: str | None) -> Iterator[str]:
             yield started
 
 
-def _curl_example(url: str) -> str:
+def _examples(search_url: str) -> str:
     return (
-        f"curl -s {url}/v1/search -H 'content-type: application/json' \\\n"
-        """  -d '{"entries": [{"text": "first woman to command a Space Shuttle"}], "top_k": 3}'"""
+        "search:\n"
+        f"  curl -s {search_url}/v1/search -H 'content-type: application/json' \\\n"
+        """    -d '{"entries": [{"text": "first woman to command a Space Shuttle"}]}'\n"""
+        "a run, through the worker:\n"
+        "  .venv/bin/python -m hypereyes_orchestrator.cli submit --image demo/two_people.jpg \\\n"
+        "    --question 'Who are the two people in this picture?'"
     )
 
 
@@ -70,16 +74,23 @@ def _start(service: _Service, host: str, env: dict[str, str]) -> Process:
     return proc
 
 
-def up(host: str, search_port: int, policy_port: int) -> None:
+def up(host: str, search_port: int, policy_port: int, worker_port: int) -> None:
     services = [
         _Service("search adapter", "hypereyes_search", search_port, "/readyz", "--search-port")
     ]
-    if not os.environ.get("POLICY_URL"):
+    policy_url = os.environ.get("POLICY_URL")
+    if not policy_url:
+        policy_url = f"http://{host}:{policy_port}/v1"
         services.append(
             _Service(
                 "policy simulator", "hypereyes_policy_sim", policy_port, "/health", "--policy-port"
             )
         )
+    services.append(
+        _Service(
+            "orchestrator worker", "hypereyes_orchestrator", worker_port, "/readyz", "--worker-port"
+        )
+    )
     for service in services:
         if not port_is_free(host, service.port):
             raise SystemExit(
@@ -89,10 +100,11 @@ def up(host: str, search_port: int, policy_port: int) -> None:
     with _redis(os.environ.get("REDIS_URL")) as redis_url:
         children: list[Process] = []
         try:
-            for service in services:
-                children.append(_start(service, host, {"REDIS_URL": redis_url}))
             search_url = f"http://{host}:{search_port}"
-            print(f"try:\n{_curl_example(search_url)}\nCtrl-C stops everything.", flush=True)
+            env = {"REDIS_URL": redis_url, "POLICY_URL": policy_url, "SEARCH_URL": search_url}
+            for service in services:
+                children.append(_start(service, host, env))
+            print(f"try:\n{_examples(search_url)}\nCtrl-C stops everything.", flush=True)
             if not _wait_for_signal(children):
                 raise SystemExit(1)
             print("stopping…")
@@ -129,9 +141,10 @@ def main(argv: list[str] | None = None) -> None:
     up_parser.add_argument(
         "--policy-port", type=int, default=8000, help="policy-sim's port (unless POLICY_URL)"
     )
+    up_parser.add_argument("--worker-port", type=int, default=8091, help="the worker's /metrics")
     args = parser.parse_args(argv)
     if args.command == "up":
-        up(args.host, args.search_port, args.policy_port)
+        up(args.host, args.search_port, args.policy_port, args.worker_port)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from redis.exceptions import RedisError
 from hypereyes.redis_client import create_redis
 from hypereyes.telemetry import setup_logging
 from hypereyes_orchestrator.api import RunOptions, RunResult
+from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.engine import Engine
 from hypereyes_orchestrator.export import ExportError, export_run, sft_record
 from hypereyes_orchestrator.policy import PolicyClient
@@ -30,13 +31,36 @@ from hypereyes_search.client import SearchClient
 async def _run(
     args: argparse.Namespace, settings: OrchestratorSettings, images: list[bytes]
 ) -> RunResult:
-    options = RunOptions(max_turns=args.max_turns, max_tool_calls=args.max_tool_calls)
     policy = PolicyClient(settings)
     async with SearchClient(settings.SEARCH_URL) as search:
         try:
-            return await Engine(policy, search).run(args.question, images, options)
+            return await Engine(policy, search).run(args.question, images, _options(args))
         finally:
             await policy.aclose()
+
+
+async def _submit(
+    args: argparse.Namespace, settings: OrchestratorSettings, images: list[bytes]
+) -> RunResult:
+    redis = create_redis(settings)
+    client = OrchestratorClient(redis, ttl_s=settings.ORCH_RUN_TTL_S)
+    try:
+        run_id = await client.submit(args.question, images, _options(args))
+        print(f"submitted {run_id}", file=sys.stderr, flush=True)
+        async for event in client.events(run_id):
+            print(f"{event.type} {_summary(event.data)}", file=sys.stderr, flush=True)
+        return await client.wait(run_id)
+    finally:
+        await redis.aclose()
+
+
+def _summary(data: dict[str, Any]) -> str:
+    text = json.dumps(data, ensure_ascii=False)
+    return text if len(text) <= 160 else text[:157] + "…"
+
+
+def _options(args: argparse.Namespace) -> RunOptions:
+    return RunOptions(max_turns=args.max_turns, max_tool_calls=args.max_tool_calls)
 
 
 async def _export(
@@ -60,9 +84,11 @@ def _jsonl(records: list[dict[str, Any]]) -> str:
 
 
 def _command(args: argparse.Namespace, settings: OrchestratorSettings) -> None:
-    if args.command == "run":
-        result = asyncio.run(_run(args, settings, [Path(p).read_bytes() for p in args.image]))
-        if args.sft:
+    if args.command in ("run", "submit"):
+        images = [Path(p).read_bytes() for p in args.image]
+        command = _run if args.command == "run" else _submit
+        result = asyncio.run(command(args, settings, images))
+        if args.command == "run" and args.sft:
             with Path(args.sft).open("a", encoding="utf-8") as out:
                 out.write(_jsonl([sft_record("local", result.messages, result)]))
         exclude = None if args.trajectory else {"trajectory"}
@@ -81,12 +107,14 @@ def _command(args: argparse.Namespace, settings: OrchestratorSettings) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(prog="python -m hypereyes_orchestrator.cli")
     commands = parser.add_subparsers(dest="command", required=True)
+    submit = commands.add_parser("submit", help="queue a run for the workers and follow it")
     run = commands.add_parser("run", help="one run in this process; prints its result")
-    run.add_argument("--image", action="append", default=[], help="an image file (repeatable)")
-    run.add_argument("--question", required=True)
-    run.add_argument("--max-turns", type=int, default=9)
-    run.add_argument("--max-tool-calls", type=int, default=8)
-    run.add_argument("--trajectory", action="store_true", help="print every turn too")
+    for command in (submit, run):
+        command.add_argument("--image", action="append", default=[], help="an image (repeatable)")
+        command.add_argument("--question", required=True)
+        command.add_argument("--max-turns", type=int, default=9)
+        command.add_argument("--max-tool-calls", type=int, default=8)
+        command.add_argument("--trajectory", action="store_true", help="print every turn too")
     run.add_argument("--sft", metavar="FILE", help="append the run's SFT record to FILE")
     export = commands.add_parser("export", help="finished runs from Redis as SFT JSONL")
     export.add_argument("run_ids", nargs="+", metavar="RUN_ID")
@@ -99,7 +127,7 @@ def main() -> None:
     setup_logging(settings.LOG_LEVEL)
     try:
         _command(args, settings)
-    except (OSError, ValueError, RedisError) as exc:  # a missing file, a bad option, no Redis
+    except (OSError, ValueError, RedisError, RunNotFound) as exc:  # a file, an option, Redis
         sys.exit(f"hypereyes_orchestrator: {exc}")
 
 
