@@ -1,8 +1,10 @@
-# The orchestrator (for now: one run in-process, `--image … --question …`). Build from the
-# repository root:  docker build -f services/orchestrator/Dockerfile -t hypereyes-orchestrator .
+# An orchestrator worker: runs from the Redis stream hx:runs; /healthz, /readyz and
+# /metrics on PORT (8091). Build from the repository root:
+#   docker build -f services/orchestrator/Dockerfile -t hypereyes-orchestrator .
 FROM python:3.11-slim
 COPY --from=ghcr.io/astral-sh/uv:0.13.8 /uv /usr/local/bin/uv
-ENV UV_COMPILE_BYTECODE=1 UV_LINK_MODE=copy UV_PYTHON_DOWNLOADS=never PATH=/app/.venv/bin:$PATH
+ENV UV_COMPILE_BYTECODE=1 UV_LINK_MODE=copy UV_PYTHON_DOWNLOADS=never \
+    PATH=/app/.venv/bin:$PATH HOST=0.0.0.0 PORT=8091
 WORKDIR /app
 COPY pyproject.toml uv.lock .python-version ./
 # Every workspace member: uv needs them all to resolve the lock.
@@ -10,4 +12,6 @@ COPY services services
 COPY tool-adapters tool-adapters
 RUN uv sync --frozen --no-dev --package hypereyes-orchestrator
 USER nobody
-ENTRYPOINT ["python", "-m", "hypereyes_orchestrator"]
+EXPOSE 8091
+HEALTHCHECK --interval=10s --timeout=3s CMD python -c "import urllib.request,os; urllib.request.urlopen(f'http://127.0.0.1:{os.environ[\"PORT\"]}/healthz')"
+CMD ["python", "-m", "hypereyes_orchestrator"]

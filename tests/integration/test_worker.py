@@ -2,6 +2,7 @@
 corpus and policy-sim, driven through `hypereyes_orchestrator.client`."""
 
 import asyncio
+import base64
 import json
 import os
 import subprocess
@@ -331,10 +332,14 @@ async def test_finished_runs_export_as_chat_format_jsonl(
     assert record["id"] == run_id and record["metadata"]["status"] == "completed"
     assistant = [m["content"] for m in record["messages"] if m["role"] == "assistant"]
     assert assistant == [t.raw for t in result.trajectory]  # as generated, tags and all
-    user = record["messages"][1]["content"]
-    assert user[0]["type"] == "image_url" and user[0]["image_url"]["url"].startswith(
-        "data:image/png;base64,"
+    user = record["messages"][1]["content"]  # the JPEG as received, within the budget
+    assert (
+        user[0]["image_url"]["url"]
+        == "data:image/jpeg;base64," + base64.b64encode(image()).decode()
     )
+    crops = record["messages"][3]["content"]
+    assert [p["type"] for p in crops] == ["image_url", "image_url", "text"]
+    assert crops[0]["image_url"]["url"].startswith("data:image/png;base64,")
     # The same run in-process (`cli run`, no worker) writes the same conversation.
     local = tmp_path / "local.jsonl"
     ran = await asyncio.to_thread(

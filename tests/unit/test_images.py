@@ -79,6 +79,21 @@ def test_transparency_becomes_white() -> None:
     assert images.decode_image(data).image.getpixel((1, 1)) == (255, 255, 255)
 
 
+def test_only_bytes_every_decoder_shows_alike_are_plain() -> None:
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    rgb = gradient(16, 16)
+    plain = [encode(rgb, "JPEG"), encode(rgb, "PNG")]
+    not_plain = [
+        encode(rgb, "JPEG", exif=exif.tobytes()),  # a decoder that ignores EXIF turns it
+        encode(Image.new("RGBA", (4, 4), (0, 0, 0, 0)), "PNG"),  # transparency
+        encode(rgb.convert("L"), "PNG"),  # not RGB
+        encode(rgb, "WEBP"),
+    ]
+    assert [images.decode_image(d).plain for d in plain] == [True, True]
+    assert [images.decode_image(d).plain for d in not_plain] == [False] * 4
+
+
 @pytest.mark.parametrize("size", [(4000, 3000), (1920, 1080), (20000, 300), (40, 60000)])
 def test_token_budget_is_met_with_sides_on_the_token_grid(size: tuple[int, int]) -> None:
     fitted = images.fit_token_budget(Image.new("RGB", size), max_tokens=1200)

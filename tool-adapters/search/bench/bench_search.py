@@ -25,19 +25,12 @@ import time
 import aiohttp
 import httpx
 
-from hypereyes.supervisor import Process, redis_server
+from hypereyes.supervisor import Process, cpu_seconds, redis_server
 from hypereyes_search.api import SearchRequest
 from hypereyes_search.client import SearchClient, text
 from tests.procs import start_fake_serpapi, start_search_adapter
 
 CAP = 64
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process so far."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def pin(proc: Process, cpu: int) -> None:

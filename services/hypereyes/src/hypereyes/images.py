@@ -19,6 +19,7 @@ DEFAULT_MAX_PIXELS = 40_000_000
 #: Qwen3-VL: 16 px patches merged 2×2, so one visual token covers 32×32 px.
 QWEN3_VL_PIXELS_PER_TOKEN_SIDE = 32
 DEFAULT_MAX_VISUAL_TOKENS = 1200
+EXIF_ORIENTATION = 0x0112
 CROP_MAX_SIDE = 1000
 SEARCH_THUMBNAIL_SIDE = 1024
 SEARCH_JPEG_QUALITY = 95
@@ -35,6 +36,9 @@ class DecodedImage:
     format: str
     sha256: str
     """Of the bytes as received."""
+    plain: bool = False
+    """The bytes as received are a one-frame RGB JPEG or PNG without EXIF rotation or
+    transparency: any decoder shows exactly `image`, so they may be passed on as they are."""
 
     @property
     def width(self) -> int:
@@ -81,10 +85,21 @@ def decode_image(
             )
         try:
             opened.seek(0)
+            plain = _plain(opened)
             rgb = _to_rgb(ImageOps.exif_transpose(opened))
         except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
             raise ImageError(f"the {fmt} image is truncated or corrupt") from None
-    return DecodedImage(image=rgb, format=fmt, sha256=content_hash(data))
+    return DecodedImage(image=rgb, format=fmt, sha256=content_hash(data), plain=plain)
+
+
+def _plain(image: Image.Image) -> bool:
+    return (
+        image.format in ("JPEG", "PNG")
+        and image.mode == "RGB"
+        and "transparency" not in image.info
+        and getattr(image, "n_frames", 1) == 1
+        and image.getexif().get(EXIF_ORIENTATION, 1) == 1
+    )
 
 
 def _to_rgb(image: Image.Image) -> Image.Image:
@@ -158,8 +173,10 @@ def crop_box(
 
 
 def encode_png(image: Image.Image) -> bytes:
+    # Level 1: a third of level 6's CPU on photos for about 4 % more bytes (measured on the
+    # demo mosaics: 47 vs 140 ms for a 1024×688 picture), and these bytes only cross a LAN.
     out = io.BytesIO()
-    image.save(out, format="PNG", optimize=False, compress_level=6)
+    image.save(out, format="PNG", optimize=False, compress_level=1)
     return out.getvalue()
 
 

@@ -5,11 +5,18 @@ policy's text and (unless the turn ended the run) the message that answered it.
 """
 
 import base64
+from collections.abc import Sequence
 from typing import Any
 
 from PIL import Image
 
-from hypereyes.images import content_hash, encode_png, fit_token_budget
+from hypereyes.images import (
+    DecodedImage,
+    content_hash,
+    decode_image,
+    encode_png,
+    fit_token_budget,
+)
 from hypereyes.protocol.prompts import system_prompt
 from hypereyes_orchestrator.api import TurnRecord
 from hypereyes_orchestrator.state import RunState
@@ -19,11 +26,22 @@ Parts = dict[str, dict[str, Any]]
 
 
 def image_part(image: Image.Image) -> dict[str, Any]:
-    """The image within the visual-token budget, as a data URL with a stable `uuid` (its
-    sha256) so vLLM's multimodal cache can reuse it. CPU-heavy: call it in a thread."""
-    png = encode_png(fit_token_budget(image))
-    url = "data:image/png;base64," + base64.b64encode(png).decode()
-    return {"type": "image_url", "image_url": {"url": url}, "uuid": content_hash(png)}
+    """The image within the visual-token budget, as a PNG data URL with a stable `uuid`
+    (its sha256) so vLLM's multimodal cache can reuse it. CPU-heavy: call it in a thread."""
+    return _part(encode_png(fit_token_budget(image)), "image/png")
+
+
+def input_part(data: bytes, decoded: DecodedImage) -> dict[str, Any]:
+    """A user's image: passed on as received when the model would see the same pixels
+    (within the budget, plain JPEG or PNG), else re-encoded like a crop."""
+    if decoded.plain and fit_token_budget(decoded.image).size == decoded.image.size:
+        return _part(data, "image/jpeg" if decoded.format == "JPEG" else "image/png")
+    return image_part(decoded.image)
+
+
+def _part(data: bytes, mime: str) -> dict[str, Any]:
+    url = f"data:{mime};base64," + base64.b64encode(data).decode()
+    return {"type": "image_url", "image_url": {"url": url}, "uuid": content_hash(data)}
 
 
 def input_ids(state: RunState) -> list[str]:
@@ -55,13 +73,21 @@ def conversation(state: RunState, parts: Parts) -> list[dict[str, Any]]:
     return messages
 
 
-def restore(state: RunState, inputs: list[Image.Image]) -> Parts:
-    """Bring a state's pixels back: recut its crops, re-encode every attached image
-    (byte-identical to the first time). CPU-heavy: call it in a thread."""
-    state.registry.restore(inputs)
-    ids = input_ids(state) + [i for turn in state.trajectory for i in turn.attached]
-    images = {i: state.registry.get(i) for i in ids}
-    return {i: image_part(image) for i, image in images.items() if image is not None}
+def restore(state: RunState, images: Sequence[bytes]) -> Parts:
+    """Decode the inputs, recut the crops and encode every attached image: at a run's
+    start, or byte-identical to then on resume. Raises ImageError for an input that
+    can't be used. CPU-heavy: call it in a thread."""
+    decoded = [decode_image(data) for data in images]
+    state.registry.restore([d.image for d in decoded])
+    parts = {
+        image_id: input_part(data, d)
+        for image_id, data, d in zip(input_ids(state), images, decoded, strict=True)
+    }
+    for image_id in (i for turn in state.trajectory for i in turn.attached):
+        image = state.registry.get(image_id)
+        if image is not None:
+            parts[image_id] = image_part(image)
+    return parts
 
 
 def _text(text: str) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from typing import Any
 
 from opentelemetry import trace
 
-from hypereyes.images import ImageError, content_hash, decode_image
+from hypereyes.images import ImageError, content_hash
 from hypereyes.protocol import observations as obs
 from hypereyes.protocol.actions import ToolCall, parse_turn
 from hypereyes_orchestrator import metrics
@@ -143,10 +143,9 @@ class Engine:
     async def _restore(self, run: _Run, images: Sequence[bytes]) -> None:
         """Decode the inputs, recut the crops and rebuild the conversation so far."""
         state, registry = run.state, run.state.registry
-        decoded = [(await asyncio.to_thread(decode_image, data)).image for data in images]
         if registry.issued == 0:  # a fresh run: the inputs are img_0…
-            registry.issued = registry.attached = len(decoded)
-        run.parts = await asyncio.to_thread(restore, state, decoded)
+            registry.issued = registry.attached = len(images)
+        run.parts = await asyncio.to_thread(restore, state, images)
         run.messages = conversation(state, run.parts)
 
     @staticmethod

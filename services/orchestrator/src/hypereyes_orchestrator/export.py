@@ -12,7 +12,6 @@ from typing import Any
 
 from redis.asyncio import Redis
 
-from hypereyes.images import decode_image
 from hypereyes.imagestore import ImageStore
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.conversation import conversation, restore
@@ -48,7 +47,7 @@ async def export_run(redis: "Redis", run_id: str) -> dict[str, Any]:
         data = await store.get(sha)
         if data is None:
             raise ExportError(f"{run_id}: an input image has expired from the image store")
-        images.append((await asyncio.to_thread(decode_image, data)).image)
+        images.append(data)
     parts = await asyncio.to_thread(restore, state, images)
     messages = conversation(state, parts)
     return sft_record(run_id, messages, RunResult.model_validate_json(result_json))

@@ -64,7 +64,8 @@ async def run_round(
 ) -> Round:
     searches: list[_Search] = []
     plans: list[Any] = []
-    attachments: Parts = {}
+    attach: dict[str, Image.Image] = {}
+    """Crops to attach, in order: encoded for the policy while the searches run."""
     # One span per call; they overlap, as the calls do: all are searched in one batch.
     spans = [
         _tracer.start_span(
@@ -81,11 +82,11 @@ async def run_round(
                     call,
                     registry=registry,
                     searches=searches,
-                    attachments=attachments,
+                    attach=attach,
                     max_images=max_images,
                 )
             )
-        await _search_all(search, searches, top_k)
+        parts, _ = await asyncio.gather(_encode(attach), _search_all(search, searches, top_k))
     finally:
         for index, span in enumerate(spans):
             mine = [s for s in searches if s.call == index]
@@ -107,7 +108,7 @@ async def run_round(
     searched = sum(s.send for s in searches)
     return Round(
         "\n".join(pieces),
-        attachments=attachments,
+        attachments=parts,
         tools=records,
         invocations=searched,
     )
@@ -119,7 +120,7 @@ async def _plan(
     *,
     registry: ImageRegistry,
     searches: list[_Search],
-    attachments: Parts,
+    attach: dict[str, Image.Image],
     max_images: int,
 ) -> Any:
     """What to search for one call; returns what rendering needs besides the results."""
@@ -158,7 +159,7 @@ async def _plan(
         regions.append((new_id, True))
         searches.append(_Search(index, new_id, image_bytes(thumbnail)))
         if registry.attached < max_images:
-            attachments[new_id] = await asyncio.to_thread(image_part, cut)
+            attach[new_id] = cut
             registry.attached += 1
         else:
             not_attached.append(new_id)
@@ -178,6 +179,11 @@ def _crop(image: Image.Image, box: object) -> tuple[Image.Image, bytes, list[flo
     except (ImageError, TypeError, ValueError, OverflowError):
         return None
     return crop, search_thumbnail(crop), numbers
+
+
+async def _encode(crops: dict[str, Image.Image]) -> Parts:
+    encoded = await asyncio.gather(*(asyncio.to_thread(image_part, c) for c in crops.values()))
+    return dict(zip(crops, encoded, strict=True))
 
 
 async def _search_all(search: SearchClient, searches: list[_Search], top_k: int) -> None:
