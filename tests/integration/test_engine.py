@@ -8,6 +8,7 @@ from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 
 from demo.mosaics import HERE, MOSAICS
@@ -256,3 +257,36 @@ async def test_a_full_context_asks_for_the_answer(engine_for: Any, tmp_path: Pat
     assert result.status == "completed" and result.tool_rounds == 1
     first = result.trajectory[0].observation
     assert first is not None and "您不能再调用工具了" in first  # told to answer at once
+
+
+async def test_a_region_whose_search_fails_is_said_and_the_others_are_searched(
+    engine_for: Any,
+    tmp_path: Path,
+    start_adapter: Any,
+    serpapi_env: dict[str, str],
+    fake_serpapi: str,
+) -> None:
+    turns = [
+        '<reason>r</reason><tool_call>{"name": "image_search", "arguments": {"image_id": '
+        '"img_0", "area": [[0, 0, 0.5, 1], [0.5, 0, 1, 1]]}}</tool_call>',
+        "<reason>r</reason><answer>one of them</answer>",
+    ]
+    _, adapter_url = start_adapter(**serpapi_env, SERPAPI_MAX_RETRIES=0)
+    # The next upstream request fails: one of the two regions, whichever goes first.
+    httpx.post(f"{fake_serpapi}/_control/config", json={"fail_next": 1}).raise_for_status()
+    proc, url = script_sim(tmp_path, turns, "Q?")
+    try:
+        result = await engine_for(url, search_url=adapter_url).run(
+            "Q?", [(HERE / MOSAICS[0].file).read_bytes()]
+        )
+    finally:
+        proc.stop()
+    assert result.status == "completed" and result.tool_invocations == 2
+    searches = result.trajectory[0].tools[0].searches
+    failed = [s for s in searches if s.error is not None]
+    found = [s for s in searches if s.error is None]
+    assert len(failed) == 1 and len(found) == 1 and found[0].items > 0
+    observation = result.trajectory[0].observation or ""
+    assert observation.startswith("<tool_response>裁剪成功: img_1, img_2")
+    assert f"[ {failed[0].target} 图像搜索结果]: \n搜索失败: " in observation
+    assert f"[ {found[0].target} 图像搜索结果]: \n1. " in observation

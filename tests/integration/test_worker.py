@@ -297,14 +297,18 @@ async def test_runs_that_cannot_run_fail_with_a_reason(
     orphan = await client.submit(MOSAIC.question, [orphan_bytes])
     await redis_async.delete(ImageStore.key(content_hash(orphan_bytes)))
     broken = await client.submit("What is this?", [b"not an image"])
+    unreadable = await client.submit(MOSAIC.question, [image()])
+    await redis_async.hset(run_key(unreadable), "state", '{"version": 99}')  # a future layout
     workers(heuristic_sim)
-    results = [await client.wait(run_id) for run_id in (poisoned, orphan, broken)]
-    assert [r.status for r in results] == ["failed"] * 3
+    runs = (poisoned, orphan, broken, unreadable)
+    results = [await client.wait(run_id) for run_id in runs]
+    assert [r.status for r in results] == ["failed"] * 4
     assert results[0].error == "no worker finished the run in 3 attempts"
     assert results[1].error is not None and "no longer in the image store" in results[1].error
     assert results[2].error is not None and results[2].error.startswith(
         "an input image can't be used"
     )
+    assert results[3].error == "the run's request or checkpoint can't be read"
     errors = [e for e in await collect(client, broken) if e.type == "error"]
     assert len(errors) == 1 and errors[0].data["status"] == "failed"
 

@@ -113,6 +113,23 @@ class RunResult(BaseModel):
     messages: list[dict[str, Any]] = Field(exclude=True, default_factory=list)
     """The conversation as sent to the policy (images as data URLs); not serialised."""
 
+    @classmethod
+    def empty(cls, status: RunStatus, error: str, *, queue_s: float = 0.0) -> "RunResult":
+        """The result of a run that ended before its first turn."""
+        queue_ms = round(queue_s * 1000, 3)
+        return cls(
+            status=status,
+            error=error,
+            usage=Usage(),
+            tool_rounds=0,
+            tool_invocations=0,
+            images=0,
+            latency_ms=Latency(
+                total_ms=queue_ms, queue_ms=queue_ms, policy_ms=0, tools_ms=0, overhead_ms=0
+            ),
+            trajectory=[],
+        )
+
 
 class RunRequest(BaseModel):
     """What a submitted run asks; its images are in the image store, by sha256."""

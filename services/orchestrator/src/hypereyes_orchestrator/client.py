@@ -23,13 +23,11 @@ from redis.asyncio import Redis
 
 from hypereyes.imagestore import ImageStore
 from hypereyes_orchestrator.api import (
-    Latency,
     RunEvent,
     RunInfo,
     RunOptions,
     RunRequest,
     RunResult,
-    Usage,
 )
 from hypereyes_orchestrator.store import (
     EVENTS_MAXLEN,
@@ -160,7 +158,9 @@ class OrchestratorClient:
         if created is not None:
             now_ms = await redis_now_ms(self._redis)
         queue_s = max(0.0, (now_ms - int(created or 0)) / 1000)
-        result = _cancelled_in_queue(queue_s)
+        result = RunResult.empty(
+            "cancelled", "cancelled before a worker started it", queue_s=queue_s
+        )
         answer = await self._scripts.cancel(
             keys=[run_key(run_id), STREAM, events_key(run_id)],
             args=[
@@ -201,19 +201,3 @@ def _event(entry: str, fields: dict[bytes, bytes]) -> RunEvent | None:
 
 def _seconds(ms: bytes | None) -> float | None:
     return int(ms) / 1000 if ms else None
-
-
-def _cancelled_in_queue(queue_s: float) -> RunResult:
-    queue_ms = round(queue_s * 1000, 3)
-    return RunResult(
-        status="cancelled",
-        error="cancelled before a worker started it",
-        usage=Usage(),
-        tool_rounds=0,
-        tool_invocations=0,
-        images=0,
-        latency_ms=Latency(
-            total_ms=queue_ms, queue_ms=queue_ms, policy_ms=0, tools_ms=0, overhead_ms=0
-        ),
-        trajectory=[],
-    )

@@ -5,7 +5,7 @@ its parent's id and its box, cut again on resume (cropping and PNG encoding are
 deterministic, so the rebuilt conversation is byte-identical and vLLM's caches still hit).
 """
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from PIL import Image
 from pydantic import BaseModel, Field, PrivateAttr
@@ -51,6 +51,8 @@ class ImageRegistry(BaseModel):
 class RunState(BaseModel):
     """Everything a run has done so far; the next turn needs nothing else."""
 
+    version: Literal[1] = 1
+    """The checkpoint's layout: a worker refuses (fails the run) one it doesn't know."""
     question: str
     images: list[str]
     """The input images' sha256, in order: `img_0…`."""

@@ -116,7 +116,7 @@ FINISH = (
     _FINISH
     + """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return 0 end
-redis.call('HSET', KEYS[1], 'state', ARGV[8])
+if ARGV[8] ~= '' then redis.call('HSET', KEYS[1], 'state', ARGV[8]) end
 finish(2)
 return 1
 """

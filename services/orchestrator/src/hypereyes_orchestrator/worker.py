@@ -29,6 +29,7 @@ from typing import Any
 
 from opentelemetry import context as otel_context
 from opentelemetry import propagate
+from pydantic import ValidationError
 from redis.asyncio import Redis
 from redis.exceptions import RedisError, ResponseError
 
@@ -160,6 +161,10 @@ class Worker:
             if active.lost:
                 metrics.ABANDONED.inc()
             log.warning("run %s stopped here, left for another attempt: %s", active.run_id, exc)
+        except Exception:  # a bug: left pending, so it is retried until ORCH_MAX_ATTEMPTS
+            log.exception(
+                "run %s failed in its worker task; left for another attempt", active.run_id
+            )
         except asyncio.CancelledError:
             if not active.lost:  # shutting down: hand it over, then let the cancel through
                 await self._release(active)
@@ -180,46 +185,49 @@ class Worker:
             return
         active.started = True
         attempts, now_ms = int(reply[1]), int(reply[2])
-        request = RunRequest.model_validate_json(reply[3])
-        state = _state(request, reply[4])
+        hooks = _Hooks(
+            functools.partial(self._emit, active), functools.partial(self._checkpoint, active)
+        )
+        # Checked first, so that a run that crashes its worker whatever it holds still ends.
+        if attempts > self._settings.ORCH_MAX_ATTEMPTS:
+            await self._fail(
+                active, hooks, f"no worker finished the run in {attempts - 1} attempts"
+            )
+            return
+        try:
+            request = RunRequest.model_validate_json(reply[3])
+            state = _state(request, reply[4])
+        except ValidationError:
+            await self._fail(active, hooks, "the run's request or checkpoint can't be read")
+            return
         if not reply[4]:
             state.queue_s = max(0.0, (now_ms - int(reply[5])) / 1000)
             metrics.QUEUE_WAIT.observe(state.queue_s)
         if reply[6]:
             active.cancel.set()
-        hooks = _Hooks(
-            functools.partial(self._emit, active), functools.partial(self._checkpoint, active)
-        )
         await hooks.event(
             "run.started",
             {"attempt": attempts, "worker": self.name, "turn": len(state.trajectory)},
         )
-        result = await self._result(state, request, attempts, hooks, active)
-        await self._finish(active, state, result)
-
-    async def _result(
-        self,
-        state: RunState,
-        request: RunRequest,
-        attempts: int,
-        hooks: "_Hooks",
-        active: _Active,
-    ) -> RunResult:
-        if attempts > self._settings.ORCH_MAX_ATTEMPTS:
-            error = f"no worker finished the run in {attempts - 1} attempts"
-            await hooks.event("error", {"status": "failed", "message": error})
-            return result_of(state, "failed", error=error)
-        images = [await self._images.get(sha) for sha in request.images]
-        if any(data is None for data in images):
-            error = "an input image is no longer in the image store (expired or deleted)"
-            await hooks.event("error", {"status": "failed", "message": error})
-            return result_of(state, "failed", error=error)
         if attempts > 1:
             metrics.RECLAIMED.inc()
+        images = [await self._images.get(sha) for sha in request.images]
         inputs = [data for data in images if data is not None]
-        return await self._engine.resume(state, inputs, hooks=hooks, cancel=active.cancel)
+        if len(inputs) < len(images):
+            error = "an input image is no longer in the image store (expired or deleted)"
+            await hooks.event("error", {"status": "failed", "message": error})
+            result = result_of(state, "failed", error=error)
+        else:
+            result = await self._engine.resume(state, inputs, hooks=hooks, cancel=active.cancel)
+        await self._finish(active, state, result)
 
-    async def _finish(self, active: _Active, state: RunState, result: RunResult) -> None:
+    async def _fail(self, active: _Active, hooks: "_Hooks", error: str) -> None:
+        """End a run that can't be run at all (no usable state), saying why."""
+        await hooks.event("error", {"status": "failed", "message": error})
+        metrics.RUNS.labels("failed").inc()
+        await self._finish(active, None, RunResult.empty("failed", error))
+
+    async def _finish(self, active: _Active, state: RunState | None, result: RunResult) -> None:
         ttl = self._settings.ORCH_RUN_TTL_S
         summary = result.model_dump(mode="json", exclude={"trajectory"})
         done = await self._scripts.finish(
@@ -232,7 +240,7 @@ class Worker:
                 dumps(summary),
                 ttl,
                 EVENTS_MAXLEN,
-                state.model_dump_json(),
+                state.model_dump_json() if state is not None else "",
             ],
         )
         if not done:
