@@ -249,7 +249,26 @@ async def test_a_worker_that_shuts_down_hands_its_run_to_another_at_once(
     # Without the hand-back the run would wait out the 120 s visibility timeout.
     result = await asyncio.wait_for(client.wait(run_id), timeout=60)
     assert result.status == "completed" and [t.raw for t in result.trajectory] == TURNS
-    assert (await client.get(run_id)).attempts == 2
+    started = [e.data for e in await collect(client, run_id) if e.type == "run.started"]
+    assert len({s["worker"] for s in started}) == 2
+    assert (await client.get(run_id)).attempts == 1  # a hand-back is not a failed attempt
+
+
+async def test_a_draining_worker_keeps_renewing_and_finishes_its_run(
+    client: OrchestratorClient, workers: WorkerFactory, slow_script_sim: str
+) -> None:
+    # The rest of the run (3 turns of 0.4 s and more) outlasts the 1 s visibility timeout.
+    env = {"ORCH_VISIBILITY_TIMEOUT_S": 1, "ORCH_DRAIN_TIMEOUT_S": 30}
+    first, _ = workers(slow_script_sim, **env)
+    run_id = await client.submit(QUESTION, [image()])
+    await turns_done(client, run_id, 1)
+    stopping = asyncio.create_task(asyncio.to_thread(first.stop))  # SIGTERM: drain
+    workers(slow_script_sim, **env)  # ready to take over, if renewals stopped
+    result = await client.wait(run_id)
+    await stopping
+    assert result.status == "completed" and [t.raw for t in result.trajectory] == TURNS
+    started = [e.data for e in await collect(client, run_id) if e.type == "run.started"]
+    assert len(started) == 1 and (await client.get(run_id)).attempts == 1
 
 
 async def test_a_worker_runs_at_most_its_concurrency(

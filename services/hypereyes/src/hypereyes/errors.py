@@ -68,7 +68,7 @@ def describe_location(loc: Sequence[int | str]) -> str:
     return out or "body"
 
 
-def _validation_message(errors: Sequence[Any]) -> tuple[str, str | None]:
+def validation_message(errors: Sequence[Any]) -> tuple[str, str | None]:
     first = errors[0]
     if first.get("type") == "json_invalid":
         return (
@@ -85,7 +85,7 @@ def _validation_message(errors: Sequence[Any]) -> tuple[str, str | None]:
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
-        message, param = _validation_message(exc.errors())
+        message, param = validation_message(exc.errors())
         return error_response(422, message, param=param)
 
     @app.exception_handler(HTTPException)

@@ -155,7 +155,8 @@ class RunInfo(BaseModel):
     status: Literal["queued", "running"] | RunStatus
     request: RunRequest
     attempts: int
-    """Deliveries to a worker: more than one means a worker died or handed it over."""
+    """Starts by a worker, hand-overs on shutdown not counted: more than one means a
+    worker died (or stalled) during the run."""
     turns: int
     """Turns done, as of the last checkpoint (or the end)."""
     created_at: float

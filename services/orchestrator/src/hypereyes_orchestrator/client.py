@@ -23,6 +23,7 @@ from redis.asyncio import Redis
 
 from hypereyes.imagestore import ImageStore
 from hypereyes_orchestrator.api import (
+    FINAL_STATUSES,
     RunEvent,
     RunInfo,
     RunOptions,
@@ -175,6 +176,18 @@ class OrchestratorClient:
         if answer == b"missing":
             raise RunNotFound(run_id)
         return await self.get(run_id)
+
+    async def finished(self, run_ids: Sequence[str]) -> set[str]:
+        """Which of these runs have ended, or no longer exist (expired)."""
+        async with self._redis.pipeline(transaction=False) as pipe:
+            for run_id in run_ids:
+                pipe.hget(run_key(run_id), "status")
+            statuses = await pipe.execute()
+        return {
+            run_id
+            for run_id, status in zip(run_ids, statuses, strict=True)
+            if status is None or status.decode() in FINAL_STATUSES
+        }
 
     async def workers(self) -> list[str]:
         """The workers that renewed their runs within the visibility timeout."""

@@ -71,7 +71,7 @@ redis.call('EXPIRE', KEYS[1], ARGV[4])
 return {1, entry}
 """
 
-# KEYS: run. ARGV: worker. → {'missing'} | {'done'} | {'run', attempts, now, request,
+# KEYS: run. ARGV: worker, ttl. → {'missing'} | {'done'} | {'run', attempts, now, request,
 # state, created_ms, cancel}
 START = (
     _NOW
@@ -82,16 +82,27 @@ if status ~= 'queued' and status ~= 'running' then return {'done'} end
 redis.call('HSET', KEYS[1], 'owner', ARGV[1], 'status', 'running')
 redis.call('HSETNX', KEYS[1], 'started_ms', now)
 local attempts = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
+redis.call('EXPIRE', KEYS[1], ARGV[2])
 local f = redis.call('HMGET', KEYS[1], 'request', 'state', 'created_ms', 'cancel')
 return {'run', attempts, now, f[1], f[2] or '', f[3], f[4] or ''}
 """
 )
 
-# KEYS: run. ARGV: worker, state, turns. → -1 (not ours), 0, 1 (cancel requested)
+# KEYS: run. ARGV: worker, state, turns, ttl. → -1 (not ours), 0, 1 (cancel requested)
 CHECKPOINT = """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return -1 end
 redis.call('HSET', KEYS[1], 'state', ARGV[2], 'turns', ARGV[3])
+redis.call('EXPIRE', KEYS[1], ARGV[4])
 return redis.call('HEXISTS', KEYS[1], 'cancel')
+"""
+
+# KEYS: run, events. ARGV: worker, type, data, ttl, cap. An event of the run's owner only,
+# so a worker that lost the run can't interleave its events. → -1 (not ours), 1
+EMIT = """
+if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return -1 end
+redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[5], '*', 'type', ARGV[2], 'data', ARGV[3])
+redis.call('EXPIRE', KEYS[2], ARGV[4])
+return 1
 """
 
 # KEYS: run, stream. ARGV: worker, group, entry. Renews the entry's claim (its idle time
@@ -103,10 +114,12 @@ return redis.call('HEXISTS', KEYS[1], 'cancel')
 """
 
 # KEYS: run, stream. ARGV: worker, group, entry, idle ms. Hands a run back (a worker that
-# shuts down): its entry looks abandoned at once, so the next reclaim takes it.
+# shuts down): its entry looks abandoned at once, so the next reclaim takes it; a hand-back
+# is not a failed attempt.
 RELEASE = """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return 0 end
 redis.call('HDEL', KEYS[1], 'owner')
+redis.call('HINCRBY', KEYS[1], 'attempts', -1)
 redis.call('XCLAIM', KEYS[2], ARGV[2], ARGV[1], 0, ARGV[3], 'IDLE', ARGV[4], 'JUSTID')
 return 1
 """
@@ -147,6 +160,7 @@ class Scripts:
     submit: AsyncScript
     start: AsyncScript
     checkpoint: AsyncScript
+    emit: AsyncScript
     heartbeat: AsyncScript
     release: AsyncScript
     finish: AsyncScript
@@ -157,7 +171,7 @@ class Scripts:
         return cls(
             *(
                 redis.register_script(s)
-                for s in (SUBMIT, START, CHECKPOINT, HEARTBEAT, RELEASE, FINISH, CANCEL)
+                for s in (SUBMIT, START, CHECKPOINT, EMIT, HEARTBEAT, RELEASE, FINISH, CANCEL)
             )
         )
 
@@ -169,17 +183,6 @@ async def ensure_group(redis: "Redis") -> None:
     except ResponseError as exc:
         if "BUSYGROUP" not in str(exc):
             raise
-
-
-async def add_event(
-    redis: "Redis", run_id: str, kind: str, data: dict[str, Any], ttl_s: int
-) -> str:
-    key = events_key(run_id)
-    async with redis.pipeline(transaction=True) as pipe:
-        pipe.xadd(key, {"type": kind, "data": dumps(data)}, maxlen=EVENTS_MAXLEN, approximate=True)
-        pipe.expire(key, ttl_s)
-        event_id, _ = await pipe.execute()
-    return str(event_id.decode())
 
 
 async def redis_now_ms(redis: "Redis") -> int:

@@ -42,10 +42,10 @@ from hypereyes_orchestrator.state import RunState
 from hypereyes_orchestrator.store import (
     EVENTS_MAXLEN,
     GROUP,
+    RUN_ID,
     STREAM,
     WORKERS,
     Scripts,
-    add_event,
     dumps,
     ensure_group,
     events_key,
@@ -82,6 +82,7 @@ class Worker:
         self._stopping = asyncio.Event()
         self._last_tick = 0.0
         self._cursor = "0-0"
+        self._tending: asyncio.Task[None] | None = None
 
     @property
     def active(self) -> int:
@@ -92,14 +93,10 @@ class Worker:
         return time.monotonic() - self._last_tick < 3 * self._settings.ORCH_HEARTBEAT_S + 1
 
     async def serve(self) -> None:
-        """Consume and tend until `stop()`."""
-        tend = asyncio.create_task(self._tend())
-        try:
-            await self._consume()
-        finally:
-            tend.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await tend
+        """Consume until `stop()`; tend (renew, reclaim, publish) until `stop()` is done,
+        so that draining runs stay renewed and cancellable."""
+        self._tending = asyncio.create_task(self._tend())
+        await self._consume()
 
     async def stop(self) -> None:
         """Stop reading, let runs finish within the drain timeout, hand back the rest."""
@@ -110,8 +107,21 @@ class Worker:
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+        if self._tending is not None:
+            self._tending.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._tending
         with contextlib.suppress(RedisError):
             await self._redis.zrem(WORKERS, self.name)
+            await self._leave_group()
+
+    async def _leave_group(self) -> None:
+        """Delete this consumer once it holds nothing, so restarts don't pile them up."""
+        pending = await self._redis.xpending_range(
+            STREAM, GROUP, min="-", max="+", count=1, consumername=self.name
+        )
+        if not pending:
+            await self._redis.xgroup_delconsumer(STREAM, GROUP, self.name)
 
     async def _consume(self) -> None:
         while not self._stopping.is_set():
@@ -122,13 +132,15 @@ class Worker:
                 continue
             try:
                 reply = await self._read(free)
+                for _, entries in reply:
+                    for entry, fields in entries:
+                        await self._spawn(entry, fields)
             except RedisError as exc:
                 log.warning("reading %s failed (%s); retrying", STREAM, exc)
                 await self._wait(self._stopping, 1.0)
-                continue
-            for _, entries in reply:
-                for entry, fields in entries:
-                    self._spawn(entry, fields)
+            except Exception:  # a bug must not stop the consumer for good
+                log.exception("consuming %s failed; retrying", STREAM)
+                await self._wait(self._stopping, 1.0)
 
     async def _read(self, count: int) -> Any:
         try:
@@ -142,11 +154,18 @@ class Worker:
             return []
         return reply or []
 
-    def _spawn(self, entry: bytes | str, fields: dict[bytes, bytes] | None) -> None:
+    async def _spawn(self, entry: bytes | str, fields: dict[bytes, bytes] | None) -> None:
         entry_id = entry.decode() if isinstance(entry, bytes) else entry
-        run_id = (fields or {}).get(b"run", b"").decode()
-        if not run_id or self._stopping.is_set() or run_id in self._active:
-            return  # an entry without a run id is dropped when it is reclaimed and acked
+        run_id = (fields or {}).get(b"run", b"").decode(errors="replace")
+        if not RUN_ID.match(run_id):
+            log.warning("dropping stream entry %s: no valid run id", entry_id)
+            await self._drop(entry_id)
+            return
+        if run_id in self._active:
+            return
+        if self._stopping.is_set() or len(self._active) >= self._settings.ORCH_CONCURRENCY:
+            await self._hand_back(entry_id)  # read or reclaimed just as we filled up or left
+            return
         active = _Active(run_id, entry_id)
         self._active[run_id] = active
         trace = (fields or {}).get(b"trace", b"{}")
@@ -161,6 +180,8 @@ class Worker:
             if active.lost:
                 metrics.ABANDONED.inc()
             log.warning("run %s stopped here, left for another attempt: %s", active.run_id, exc)
+        except RedisError as exc:  # the run stays pending: it is reclaimed and resumed
+            log.warning("run %s: Redis failed (%s); left for reclaim", active.run_id, exc)
         except Exception:  # a bug: left pending, so it is retried until ORCH_MAX_ATTEMPTS
             log.exception(
                 "run %s failed in its worker task; left for another attempt", active.run_id
@@ -171,15 +192,15 @@ class Worker:
                 raise
             metrics.ABANDONED.inc()
             log.warning("run %s was taken over by another worker; stopped here", active.run_id)
-        except RedisError as exc:  # the run stays pending: it is reclaimed and resumed
-            log.warning("run %s: Redis failed (%s); left for reclaim", active.run_id, exc)
         finally:
             otel_context.detach(token)
             self._active.pop(active.run_id, None)
             self._freed.set()
 
     async def _run(self, active: _Active) -> None:
-        reply = await self._scripts.start(keys=[run_key(active.run_id)], args=[self.name])
+        reply = await self._scripts.start(
+            keys=[run_key(active.run_id)], args=[self.name, self._settings.ORCH_RUN_TTL_S]
+        )
         if reply[0] != b"run":  # finished (say, cancelled while queued) or expired
             await self._drop(active.entry)
             return
@@ -249,16 +270,23 @@ class Worker:
 
     async def _emit(self, active: _Active, kind: EventType, data: dict[str, Any]) -> None:
         try:
-            await add_event(self._redis, active.run_id, kind, data, self._settings.ORCH_RUN_TTL_S)
+            added = await self._scripts.emit(
+                keys=[run_key(active.run_id), events_key(active.run_id)],
+                args=[self.name, kind, dumps(data), self._settings.ORCH_RUN_TTL_S, EVENTS_MAXLEN],
+            )
         except RedisError as exc:  # the run can't be followed: leave it for another attempt
             raise RunAbandoned(f"Redis failed ({type(exc).__name__})") from exc
+        if added == -1:
+            active.lost = True
+            raise RunAbandoned("another worker took the run over")
 
     async def _checkpoint(self, active: _Active, state: RunState) -> None:
         body = state.model_dump_json()
         metrics.CHECKPOINT_BYTES.observe(len(body))
         try:
             answer = await self._scripts.checkpoint(
-                keys=[run_key(active.run_id)], args=[self.name, body, len(state.trajectory)]
+                keys=[run_key(active.run_id)],
+                args=[self.name, body, len(state.trajectory), self._settings.ORCH_RUN_TTL_S],
             )
         except RedisError as exc:
             raise RunAbandoned(f"Redis failed ({type(exc).__name__})") from exc
@@ -273,6 +301,11 @@ class Worker:
             pipe.xack(STREAM, GROUP, entry)
             pipe.xdel(STREAM, entry)
             await pipe.execute()
+
+    async def _hand_back(self, entry: str) -> None:
+        """An entry this worker won't run: marked idle, so the next reclaim anywhere takes it."""
+        idle_ms = int(self._settings.ORCH_VISIBILITY_TIMEOUT_S * 1000) + 1
+        await self._redis.xclaim(STREAM, GROUP, self.name, 0, [entry], idle=idle_ms, justid=True)
 
     async def _release(self, active: _Active) -> None:
         if not active.started:
@@ -299,6 +332,8 @@ class Worker:
                     log.warning("tending runs failed: %s", exc)
             except RedisError as exc:
                 log.warning("tending runs failed (%s); retrying", type(exc).__name__)
+            except Exception:  # a bug must not stop renewals for good
+                log.exception("tending runs failed; retrying")
             await asyncio.sleep(self._settings.ORCH_HEARTBEAT_S)
 
     async def _renew(self) -> None:
@@ -331,8 +366,8 @@ class Worker:
             if not fields:
                 await self._drop(entry.decode() if isinstance(entry, bytes) else entry)
                 continue
-            log.info("reclaiming run %s", fields.get(b"run", b"?").decode())
-            self._spawn(entry, fields)
+            log.info("reclaiming run %s", fields.get(b"run", b"?").decode(errors="replace"))
+            await self._spawn(entry, fields)
 
     async def _publish(self) -> None:
         now_ms = await redis_now_ms(self._redis)

@@ -4,6 +4,7 @@ The files in `prompts/` are copied byte for byte out of the paper's source, so a
 can diff them against it; `tests/unit/test_protocol_prompts.py` does.
 """
 
+from collections.abc import Sequence
 from functools import cache
 from importlib import resources
 from typing import Literal
@@ -31,3 +32,15 @@ def judge_prompt(question: str, response: str, correct_answer: str) -> str:
     return _read("judge.txt").format(
         question=question, response=response, correct_answer=correct_answer
     )
+
+
+def follow_up(question: str, history: Sequence[tuple[str, str]]) -> str:
+    """The question text of a follow-up: earlier questions and answers first, as context.
+
+    The checkpoint was trained on one question per conversation, so earlier exchanges are
+    given in the question itself, plainly labelled; without history it is the question.
+    """
+    if not history:
+        return question
+    earlier = "\n".join(f"Q: {q}\nA: {a}" for q, a in history)
+    return f"Earlier in this conversation:\n{earlier}\n\nQuestion: {question}"
