@@ -24,7 +24,7 @@ test: lint
 lint: env
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
-	.venv/bin/mypy services tool-adapters tests demo
+	.venv/bin/mypy gateway services tool-adapters tests demo
 
 bench: env
 	PYTHONPATH=. .venv/bin/python tool-adapters/search/bench/bench_search.py

@@ -62,3 +62,17 @@ def start_worker(env: dict[str, str], port: int | None = None) -> tuple[Process,
     url = f"http://127.0.0.1:{port}"
     proc.wait_healthy(f"{url}/readyz")
     return proc, url
+
+
+def start_gateway(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
+    """The gateway; `env` needs REDIS_URL and HYPEREYES_API_KEYS."""
+    port = port or free_port()
+    proc = Process(
+        "gateway",
+        [sys.executable, "-m", "hypereyes_gateway", "--port", str(port)],
+        env=env,
+        cwd=ROOT,
+    )
+    url = f"http://127.0.0.1:{port}"
+    proc.wait_healthy(f"{url}/healthz")
+    return proc, url

@@ -8,6 +8,7 @@ ENV UV_COMPILE_BYTECODE=1 UV_LINK_MODE=copy UV_PYTHON_DOWNLOADS=never \
 WORKDIR /app
 COPY pyproject.toml uv.lock .python-version ./
 # Every workspace member: uv needs them all to resolve the lock.
+COPY gateway gateway
 COPY services services
 COPY tool-adapters tool-adapters
 RUN uv sync --frozen --no-dev --package hypereyes-orchestrator

@@ -1,0 +1,114 @@
+"""The gateway's public API models: `/v1/ask` and `/v1/runs`."""
+
+from typing import Annotated, Any, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from hypereyes_orchestrator.api import RunInfo, RunResult, TurnRecord
+
+RunStatus = Literal[
+    "queued", "running", "completed", "budget_exhausted", "failed", "cancelled", "timeout"
+]
+
+
+class ImageInput(BaseModel):
+    """One image: `url` (http or https; the gateway fetches it) or `data` (base64, or a
+    `data:` URL)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    url: Annotated[str, Field(max_length=2048)] | None = None
+    data: str | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self) -> Self:
+        if (self.url is None) == (self.data is None):
+            raise ValueError("an image has exactly one of `url` and `data`")
+        return self
+
+
+class AskOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    max_turns: Annotated[int, Field(ge=1, le=50)] = 9
+    max_tool_calls: Annotated[int, Field(ge=0, le=49)] = 8
+    temperature: Annotated[float, Field(ge=0, le=2)] = 0.0
+    stream: bool = False
+    include_trajectory: bool = False
+    timeout_s: Annotated[float, Field(gt=0, le=3600)] = 300.0
+
+
+class AskRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    question: str
+    images: list[ImageInput] = Field(default_factory=list)
+    session_id: str | None = None
+    options: AskOptions = Field(default_factory=AskOptions)
+
+
+class Usage(BaseModel):
+    prompt_tokens: int
+    completion_tokens: int
+    total_tokens: int
+
+
+class LatencyMs(BaseModel):
+    total: float
+    queue: float
+    policy: float
+    tools: float
+    overhead: float
+
+
+class AskResponse(BaseModel):
+    """A run, finished or not (`answer`, `usage` and the rest come with the end)."""
+
+    id: str
+    session_id: str | None = None
+    status: RunStatus
+    answer: str | None = None
+    error: str | None = None
+    usage: Usage | None = None
+    tool_rounds: int | None = None
+    tool_invocations: int | None = None
+    images: int | None = None
+    latency_ms: LatencyMs | None = None
+    trajectory: list[TurnRecord] | None = None
+
+    @classmethod
+    def of(cls, info: RunInfo, *, trajectory: bool = False) -> "AskResponse":
+        response = cls(
+            id=info.id, session_id=info.request.metadata.get("session_id"), status=info.status
+        )
+        if info.result is not None:
+            response.finish(info.result, trajectory=trajectory)
+        return response
+
+    def finish(self, result: RunResult, *, trajectory: bool) -> None:
+        latency = result.latency_ms
+        self.answer, self.error = result.answer, result.error
+        self.usage = Usage(
+            prompt_tokens=result.usage.prompt_tokens,
+            completion_tokens=result.usage.completion_tokens,
+            total_tokens=result.usage.total_tokens,
+        )
+        self.tool_rounds, self.tool_invocations = result.tool_rounds, result.tool_invocations
+        self.images = result.images
+        self.latency_ms = LatencyMs(
+            total=latency.total_ms,
+            queue=latency.queue_ms,
+            policy=latency.policy_ms,
+            tools=latency.tools_ms,
+            overhead=latency.overhead_ms,
+        )
+        self.trajectory = result.trajectory if trajectory else None
+
+
+class RunEventOut(BaseModel):
+    """One SSE event's `data` on the wire is its `data` here; `id` and `event` are its
+    SSE `id:` and `event:` fields."""
+
+    id: str
+    event: str
+    data: dict[str, Any]

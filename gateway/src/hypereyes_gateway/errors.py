@@ -1,0 +1,82 @@
+"""Errors: one JSON body everywhere, in OpenAI's vocabulary on the OpenAI-compatible paths.
+
+`{"error": {"type", "message", "param", "code"}}`. On `/v1/chat/completions` and
+`/v1/models` the `type` and `code` are OpenAI's (`invalid_request_error`,
+`invalid_api_key`, …) so the `openai` SDK raises the matching exception; elsewhere they are
+the services' common ones (`hypereyes.errors`).
+"""
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException
+
+from hypereyes import errors as common
+from hypereyes_gateway import metrics
+
+OPENAI_PATHS = ("/v1/chat/", "/v1/models")
+_OPENAI_TYPES = {
+    400: ("invalid_request_error", None),
+    401: ("invalid_request_error", "invalid_api_key"),
+    404: ("invalid_request_error", "not_found"),
+    413: ("invalid_request_error", "request_too_large"),
+    415: ("invalid_request_error", None),
+    422: ("invalid_request_error", None),
+    429: ("rate_limit_error", "rate_limit_exceeded"),
+    502: ("server_error", None),
+    503: ("server_error", "unavailable"),
+    504: ("server_error", "timeout"),
+}
+
+
+class ApiError(Exception):
+    """A request refused, with what to tell the client; `reason` (bounded) counts it in
+    `hypereyes_gateway_rejections_total`."""
+
+    def __init__(
+        self,
+        status: int,
+        message: str,
+        *,
+        param: str | None = None,
+        headers: dict[str, str] | None = None,
+        reason: str | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+        self.param = param
+        self.headers = headers
+        self.reason = reason
+
+
+def respond(request: Request, error: ApiError) -> JSONResponse:
+    if not request.url.path.startswith(OPENAI_PATHS):
+        return common.error_response(
+            error.status, error.message, param=error.param, headers=error.headers
+        )
+    kind, code = _OPENAI_TYPES.get(error.status, ("server_error", None))
+    body = {"error": {"message": error.message, "type": kind, "param": error.param, "code": code}}
+    return JSONResponse(body, error.status, headers=error.headers)
+
+
+def install(app: FastAPI) -> None:
+    common.install_error_handlers(app)
+
+    @app.exception_handler(ApiError)
+    async def _api(request: Request, exc: ApiError) -> JSONResponse:
+        if exc.reason is not None:
+            metrics.REJECTED.labels(exc.reason).inc()
+        return respond(request, exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        message, param = common.validation_message(exc.errors())
+        status = 400 if request.url.path.startswith(OPENAI_PATHS) else 422
+        metrics.REJECTED.labels("invalid").inc()
+        return respond(request, ApiError(status, message, param=param))
+
+    @app.exception_handler(HTTPException)
+    async def _http(request: Request, exc: HTTPException) -> JSONResponse:
+        headers = dict(exc.headers) if exc.headers else None
+        return respond(request, ApiError(exc.status_code, str(exc.detail), headers=headers))

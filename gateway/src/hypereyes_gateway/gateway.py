@@ -1,0 +1,201 @@
+"""What the gateway does with a question, whichever API it came in by: check, admit,
+queue, then follow the run.
+
+The order is the contract: the per-minute limit first (cheap, protects the rest), then
+the inputs (question, images fetched and decoded, session), then admission (a worker is
+alive, the backlog and the key's concurrent runs are within bounds), and only then is
+anything stored or queued. A refusal at any step leaves nothing behind.
+"""
+
+import uuid
+from collections.abc import AsyncIterator, Sequence
+from dataclasses import dataclass, field
+
+from redis.asyncio import Redis
+
+from hypereyes.images import content_hash
+from hypereyes.imagestore import ImageStore
+from hypereyes.protocol.prompts import follow_up
+from hypereyes_gateway import metrics
+from hypereyes_gateway.api import ImageInput
+from hypereyes_gateway.errors import ApiError
+from hypereyes_gateway.inputs import Inputs
+from hypereyes_gateway.limits import Decision, Limits
+from hypereyes_gateway.sessions import Session, Sessions
+from hypereyes_gateway.settings import GatewaySettings
+from hypereyes_orchestrator.api import RunEvent, RunInfo, RunOptions
+from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
+
+ImageSource = ImageInput | tuple[str, bytes]
+"""A JSON image, or an uploaded file's (name, bytes)."""
+
+
+@dataclass
+class Ask:
+    question: str
+    images: Sequence[ImageSource] = ()
+    options: RunOptions = field(default_factory=RunOptions)
+    session_id: str | None = None
+    history: Sequence[tuple[str, str]] = ()
+    """Earlier exchanges the request itself carries (chat completions' messages)."""
+    api: str = "ask"
+    image_param: str = "images"
+    keep_session: bool = True
+    """Chat completions carry their context in the request: no session is kept."""
+
+
+@dataclass
+class Submitted:
+    run_id: str
+    session: Session
+
+
+class Gateway:
+    def __init__(
+        self,
+        settings: GatewaySettings,
+        redis: "Redis",
+        runs: OrchestratorClient,
+        inputs: Inputs,
+    ) -> None:
+        self._settings = settings
+        self._runs = runs
+        self._inputs = inputs
+        self._images = ImageStore(redis, ttl_s=settings.ORCH_RUN_TTL_S)
+        self._sessions = Sessions(redis, ttl_s=settings.GATEWAY_SESSION_TTL_S)
+        self._limits = Limits(
+            redis,
+            rpm=settings.GATEWAY_RATE_LIMIT_RPM,
+            max_runs=settings.GATEWAY_MAX_CONCURRENT_RUNS,
+        )
+
+    async def submit(self, key_id: str, ask: Ask) -> Submitted:
+        _admit(await self._limits.request(key_id), "rate", "requests per minute")
+        question = self._inputs.question(ask.question)
+        session = await self._session(key_id, ask.session_id)
+        self._inputs.count(len(session.images) + len(ask.images))
+        new_images = [await self._image(source, n, ask) for n, source in enumerate(ask.images)]
+        images = await self._stored(session) + new_images
+        history = [*await self._earlier(session), *ask.history]
+        await self._admission()
+        run_id = f"run_{uuid.uuid4().hex}"
+        _admit(
+            await self._limits.start_run(
+                key_id, run_id, ask.options.timeout_s, self._runs.finished
+            ),
+            "concurrency",
+            "runs at once",
+        )
+        metadata = {"key": key_id, "api": ask.api}
+        if ask.keep_session:
+            metadata["session_id"] = session.id
+        await self._runs.submit(
+            follow_up(question, history), images, ask.options, run_id=run_id, metadata=metadata
+        )
+        metrics.RUNS.labels(ask.api).inc()
+        if ask.keep_session:
+            session.images += [content_hash(data) for data in new_images]
+            session.runs.append((question, run_id))
+            await self._sessions.save(session)
+        return Submitted(run_id, session)
+
+    async def info(self, key_id: str, run_id: str) -> RunInfo:
+        try:
+            info = await self._runs.get(run_id)
+        except RunNotFound:
+            info = None
+        if info is None or info.request.metadata.get("key") != key_id:
+            raise ApiError(404, f"no run {run_id!r} (unknown, expired, or another key's)")
+        return info
+
+    async def events(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
+        await self.info(key_id, run_id)
+        async for event in self._runs.events(run_id, after):
+            yield event
+
+    async def finished(self, key_id: str, run_id: str) -> RunInfo:
+        """Follow a run to its end (the caller bounds the wait) and free its slot."""
+        async for _ in self._runs.events(run_id):
+            pass
+        await self._limits.end_run(key_id, run_id)
+        return await self.info(key_id, run_id)
+
+    async def release(self, key_id: str, run_id: str) -> None:
+        await self._limits.end_run(key_id, run_id)
+
+    async def cancel(self, key_id: str, run_id: str) -> RunInfo:
+        await self.info(key_id, run_id)
+        return await self._runs.cancel(run_id)
+
+    async def _session(self, key_id: str, session_id: str | None) -> Session:
+        if session_id is None:
+            return self._sessions.new(key_id)
+        session = await self._sessions.get(session_id, key_id)
+        if session is None:
+            raise ApiError(
+                404,
+                f"no session {session_id!r} (unknown, expired, or another key's)",
+                param="session_id",
+                reason="invalid",
+            )
+        return session
+
+    async def _image(self, source: ImageSource, number: int, ask: Ask) -> bytes:
+        param = f"{ask.image_param}[{number}]"
+        if isinstance(source, tuple):
+            name, data = source
+            return await self._inputs.image_bytes(data, param=name or param)
+        return await self._inputs.image(source, param=param)
+
+    async def _earlier(self, session: Session) -> list[tuple[str, str]]:
+        exchanges = []
+        for question, run_id in session.runs:
+            try:
+                info = await self._runs.get(run_id)
+            except RunNotFound:
+                continue
+            if info.result is not None and info.result.answer:
+                exchanges.append((question, info.result.answer))
+        return exchanges
+
+    async def _stored(self, session: Session) -> list[bytes]:
+        images = []
+        for sha in session.images:
+            data = await self._images.get(sha)
+            if data is None:
+                raise ApiError(
+                    410,
+                    "the session's images have expired; start a new session with them",
+                    param="session_id",
+                    reason="invalid",
+                )
+            images.append(data)
+        return images
+
+    async def _admission(self) -> None:
+        if not await self._runs.workers():
+            raise ApiError(
+                503,
+                "no orchestrator worker is running; retry later",
+                headers={"Retry-After": "5"},
+                reason="no_worker",
+            )
+        backlog = await self._runs.backlog()
+        if backlog.waiting >= self._settings.GATEWAY_MAX_BACKLOG:
+            raise ApiError(
+                429,
+                f"the service is busy ({backlog.waiting} runs waiting); retry later",
+                headers={"Retry-After": "5"},
+                reason="backlog",
+            )
+
+
+def _admit(decision: Decision, reason: str, what: str) -> None:
+    if decision.allowed:
+        return
+    raise ApiError(
+        429,
+        f"over this key's limit of {what}; retry in {decision.retry_after_s} s",
+        headers={"Retry-After": str(decision.retry_after_s)},
+        reason=reason,
+    )

@@ -1,0 +1,103 @@
+"""What a request brings, checked before anything is queued: the question, the images.
+
+Every refusal is an `InputError` naming the field and saying what to change. Images are
+decoded here (format allow-list, pixel-bomb guard from the header, size) so that a run is
+never queued with an image the worker would refuse; the bytes are passed on as received.
+"""
+
+import asyncio
+import base64
+import binascii
+import re
+
+from hypereyes.images import ImageError, decode_image
+from hypereyes.protocol.actions import clean_text
+from hypereyes_gateway import metrics
+from hypereyes_gateway.api import ImageInput
+from hypereyes_gateway.errors import ApiError
+from hypereyes_gateway.fetch import FetchError, ImageFetcher
+from hypereyes_gateway.settings import GatewaySettings
+
+MAX_ASPECT_RATIO = 200
+"""Qwen-VL's image processor refuses images longer than 200 times their width."""
+_DATA_URL = re.compile(r"^data:(?P<mime>[\w.+-]+/[\w.+-]+)?(?:;[\w-]+=[\w.-]+)*;base64,", re.I)
+
+
+class InputError(ApiError):
+    def __init__(self, message: str, *, param: str | None = None, status: int = 422) -> None:
+        super().__init__(status, message, param=param, reason="invalid")
+
+
+class Inputs:
+    def __init__(self, settings: GatewaySettings, fetcher: ImageFetcher) -> None:
+        self._settings = settings
+        self._fetcher = fetcher
+
+    def question(self, text: str, *, param: str = "question") -> str:
+        question = clean_text(text).strip()
+        if not question:
+            raise InputError("the question is empty", param=param)
+        limit = self._settings.GATEWAY_MAX_QUESTION_CHARS
+        if len(question) > limit:
+            raise InputError(
+                f"the question is {len(question):,} characters; the limit is {limit:,}",
+                param=param,
+            )
+        return question
+
+    def count(self, n: int, *, param: str = "images") -> None:
+        limit = self._settings.GATEWAY_MAX_IMAGES
+        if n > limit:
+            raise InputError(f"{n} images; the limit is {limit} per request", param=param)
+
+    async def image(self, source: ImageInput, *, param: str) -> bytes:
+        if source.url is not None and not source.url.startswith("data:"):
+            try:
+                with metrics.FETCH.time():
+                    data = await self._fetcher.fetch(source.url)
+            except FetchError as exc:
+                raise InputError(f"{param}: {exc}", param=param) from None
+        else:
+            data = self._base64(source.data or source.url or "", param)
+        return await self.image_bytes(data, param=param)
+
+    async def image_bytes(self, data: bytes, *, param: str) -> bytes:
+        limit = self._settings.GATEWAY_MAX_IMAGE_BYTES
+        if len(data) > limit:
+            raise InputError(
+                f"{param}: the image is {len(data):,} bytes; the limit is {limit:,}", param=param
+            )
+        try:
+            decoded = await asyncio.to_thread(
+                decode_image, data, max_pixels=self._settings.GATEWAY_MAX_IMAGE_PIXELS
+            )
+        except ImageError as exc:
+            raise InputError(f"{param}: {exc}", param=param) from None
+        long_side, short_side = (
+            max(decoded.width, decoded.height),
+            min(decoded.width, decoded.height),
+        )
+        if long_side > MAX_ASPECT_RATIO * short_side:
+            raise InputError(
+                f"{param}: the image is {decoded.width}×{decoded.height}; one side may be at most "
+                f"{MAX_ASPECT_RATIO} times the other",
+                param=param,
+            )
+        return data
+
+    def _base64(self, text: str, param: str) -> bytes:
+        match = _DATA_URL.match(text)
+        if text.startswith("data:") and match is None:
+            raise InputError(
+                f"{param}: a data URL must be base64 (data:image/...;base64,...)", param=param
+            )
+        payload = text[match.end() :] if match else text
+        limit = self._settings.GATEWAY_MAX_IMAGE_BYTES
+        if len(payload) * 3 // 4 > limit + 3:
+            raise InputError(
+                f"{param}: the image is over the limit of {limit:,} bytes", param=param
+            )
+        try:
+            return base64.b64decode("".join(payload.split()), validate=True)
+        except (binascii.Error, ValueError):
+            raise InputError(f"{param}: `data` is not valid base64", param=param) from None

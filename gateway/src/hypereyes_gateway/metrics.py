@@ -1,0 +1,27 @@
+"""Prometheus metrics of the gateway. Labels are bounded: route templates, not paths."""
+
+from prometheus_client import Counter, Gauge, Histogram
+
+from hypereyes.telemetry import LATENCY_BUCKETS_S
+
+REQUESTS = Counter(
+    "hypereyes_gateway_requests_total", "Requests, by route and status code.", ["route", "code"]
+)
+DURATION = Histogram(
+    "hypereyes_gateway_request_duration_seconds",
+    "Time to the response's first byte (a stream's start, not its end), by route.",
+    ["route"],
+    buckets=LATENCY_BUCKETS_S,
+)
+REJECTED = Counter(
+    "hypereyes_gateway_rejections_total",
+    "Requests refused before a run was queued, by reason.",
+    ["reason"],
+)
+RUNS = Counter("hypereyes_gateway_runs_submitted_total", "Runs queued, by entry point.", ["api"])
+STREAMS = Gauge("hypereyes_gateway_streams_active", "Server-Sent Event streams open.")
+FETCH = Histogram(
+    "hypereyes_gateway_image_fetch_seconds",
+    "Fetching one image URL, redirects included.",
+    buckets=LATENCY_BUCKETS_S,
+)

@@ -1,0 +1,61 @@
+"""Configuration of the gateway (environment variables)."""
+
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field
+
+from hypereyes.settings import ServiceSettings
+
+Positive = Annotated[int, Field(ge=1)]
+
+
+class GatewaySettings(ServiceSettings):
+    PORT: Annotated[int, Field(ge=1, le=65535)] = 8080
+    HYPEREYES_API_KEYS: str = Field(
+        "", description="Comma-separated sha256 hex digests of the accepted API keys."
+    )
+    HYPEREYES_API_KEYS_FILE: Path | None = Field(
+        None, description="A file of key digests, one per line (`#` comments); added to the above."
+    )
+    GATEWAY_MODEL: str = Field(
+        "hypereyes", description="The model id of /v1/models and chat completions."
+    )
+    GATEWAY_MAX_BODY_BYTES: Positive = Field(20_000_000, description="Size of a request body.")
+    GATEWAY_MAX_IMAGES: Annotated[int, Field(ge=0, le=50)] = Field(
+        8, description="Images in one request."
+    )
+    GATEWAY_MAX_IMAGE_BYTES: Positive = Field(10_000_000, description="Size of one image.")
+    GATEWAY_MAX_IMAGE_PIXELS: Positive = Field(
+        40_000_000, description="Decoded pixels of one image (bomb guard)."
+    )
+    GATEWAY_MAX_QUESTION_CHARS: Positive = Field(4000, description="Length of a question.")
+    GATEWAY_RATE_LIMIT_RPM: Positive = Field(
+        60, description="Requests per minute per API key (all gateway replicas together)."
+    )
+    GATEWAY_MAX_CONCURRENT_RUNS: Positive = Field(
+        8, description="Runs of one API key queued or running at once."
+    )
+    GATEWAY_MAX_BACKLOG: Positive = Field(
+        1000, description="Runs waiting for a worker beyond which new runs are refused (429)."
+    )
+    GATEWAY_URL_ALLOWLIST: str = Field(
+        "",
+        description="Comma-separated networks (CIDR) and host names image URLs may point to "
+        "even though they are not public (internal image hosts).",
+    )
+    GATEWAY_FETCH_TIMEOUT_S: Annotated[float, Field(gt=0)] = Field(
+        10.0, description="Time to fetch one image URL, redirects and body included."
+    )
+    GATEWAY_FETCH_MAX_REDIRECTS: Annotated[int, Field(ge=0, le=10)] = Field(
+        3, description="Redirects followed when fetching an image URL."
+    )
+    GATEWAY_SESSION_TTL_S: Annotated[int, Field(ge=60)] = Field(
+        3600, description="How long a session (its images and Q&A) is kept after its last use."
+    )
+    ORCH_RUN_TTL_S: Annotated[int, Field(ge=60)] = Field(
+        86_400, description="How long a run, its events and its images are kept."
+    )
+
+    def allowlist(self) -> list[str]:
+        return [entry.strip() for entry in self.GATEWAY_URL_ALLOWLIST.split(",") if entry.strip()]

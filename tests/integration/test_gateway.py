@@ -1,0 +1,243 @@
+"""The gateway end to end: real processes (Redis, adapter, policy-sim, worker, gateway) and
+real clients — httpx for `/v1/ask`, the `openai` SDK for the OpenAI-compatible API."""
+
+import base64
+import json
+from collections.abc import AsyncIterator, Iterator
+from typing import Any
+
+import httpx
+import openai
+import pytest
+from redis.asyncio import Redis
+
+from demo.mosaics import HERE, MOSAICS
+from hypereyes_orchestrator.client import OrchestratorClient
+from tests.stack import Stack, stack
+
+MOSAIC = MOSAICS[0]  # two people
+
+
+@pytest.fixture(scope="module")
+def hx() -> Iterator[Stack]:
+    with stack() as running:
+        yield running
+
+
+@pytest.fixture
+async def http(hx: Stack) -> AsyncIterator[httpx.AsyncClient]:
+    async with httpx.AsyncClient(base_url=hx.gateway, headers=hx.headers(), timeout=60) as c:
+        yield c
+
+
+@pytest.fixture
+async def runs(hx: Stack) -> AsyncIterator[OrchestratorClient]:
+    redis = Redis.from_url(hx.redis_url)
+    yield OrchestratorClient(redis)
+    await redis.aclose()
+
+
+def jpeg() -> bytes:
+    return (HERE / MOSAIC.file).read_bytes()
+
+
+def data_url() -> str:
+    return "data:image/jpeg;base64," + base64.b64encode(jpeg()).decode()
+
+
+def sse_events(text: str) -> list[dict[str, Any]]:
+    events = []
+    for block in text.split("\n\n"):
+        fields: dict[str, Any] = {}
+        for line in block.splitlines():
+            name, _, value = line.partition(": ")
+            if name in ("id", "event", "data"):
+                fields[name] = value
+        if "data" in fields:
+            fields["data"] = json.loads(fields["data"])
+            events.append(fields)
+    return events
+
+
+async def test_ask_answers_with_usage_rounds_latency_and_a_session(http: httpx.AsyncClient) -> None:
+    body = {"question": MOSAIC.question, "images": [{"data": data_url()}]}
+    response = await http.post("/v1/ask", json=body)
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    assert answer["status"] == "completed" and answer["answer"]
+    assert answer["tool_rounds"] == 2 and answer["tool_invocations"] == 4
+    usage = answer["usage"]
+    assert usage["total_tokens"] == usage["prompt_tokens"] + usage["completion_tokens"] > 0
+    assert set(answer["latency_ms"]) == {"total", "queue", "policy", "tools", "overhead"}
+    assert answer["session_id"].startswith("sess_") and "trajectory" not in answer
+    assert response.headers["location"] == f"/v1/runs/{answer['id']}"
+    run = (await http.get(f"/v1/runs/{answer['id']}", params={"trajectory": "true"})).json()
+    assert run["answer"] == answer["answer"] and len(run["trajectory"]) == 3
+
+
+async def test_ask_takes_a_multipart_form(http: httpx.AsyncClient) -> None:
+    files = {"image": ("two_people.jpg", jpeg(), "image/jpeg")}
+    form = {"question": MOSAIC.question, "options": json.dumps({"include_trajectory": True})}
+    response = await http.post("/v1/ask", files=files, data=form)
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    assert answer["status"] == "completed" and len(answer["trajectory"]) == 3
+
+
+async def test_ask_streams_events_and_a_reconnect_continues_after_the_last_id(
+    http: httpx.AsyncClient,
+) -> None:
+    body = {"question": MOSAIC.question, "images": [{"data": data_url()}]}
+    response = await http.post("/v1/ask", json=body, headers={"Accept": "text/event-stream"})
+    assert response.headers["content-type"].startswith("text/event-stream")
+    events = sse_events(response.text)
+    kinds = [e["event"] for e in events]
+    assert kinds[0] == "run.started" and kinds[-1] == "run.finished"
+    assert {"model.output", "tool.started", "tool.finished", "answer"} <= set(kinds)
+    assert all(e.get("id") for e in events)
+    final = events[-1]["data"]
+    assert final["status"] == "completed" and final["answer"] and final["usage"]
+    run_id = response.headers["x-run-id"]
+    again = await http.get(f"/v1/runs/{run_id}/events", headers={"Last-Event-ID": events[2]["id"]})
+    assert [e["id"] for e in sse_events(again.text)] == [e["id"] for e in events[3:]]
+
+
+async def test_a_follow_up_reuses_the_sessions_images_and_answers(
+    http: httpx.AsyncClient, runs: OrchestratorClient
+) -> None:
+    first = (
+        await http.post(
+            "/v1/ask", json={"question": MOSAIC.question, "images": [{"data": data_url()}]}
+        )
+    ).json()
+    follow = {"question": "And who is on the right?", "session_id": first["session_id"]}
+    second = (await http.post("/v1/ask", json=follow)).json()
+    assert second["status"] == "completed" and second["session_id"] == first["session_id"]
+    request = (await runs.get(second["id"])).request
+    assert request.images == (await runs.get(first["id"])).request.images  # not re-uploaded
+    assert request.question.startswith("Earlier in this conversation:\nQ: " + MOSAIC.question)
+    assert f"A: {first['answer']}" in request.question
+    assert request.question.endswith("Question: And who is on the right?")
+
+
+async def test_runs_and_sessions_belong_to_their_key(hx: Stack, http: httpx.AsyncClient) -> None:
+    mine = (await http.post("/v1/ask", json={"question": "What is Hubble?"})).json()
+    other = hx.headers(1)
+    for method, path in [
+        ("GET", f"/v1/runs/{mine['id']}"),
+        ("GET", f"/v1/runs/{mine['id']}/events"),
+        ("POST", f"/v1/runs/{mine['id']}/cancel"),
+    ]:
+        response = await http.request(method, path, headers=other)
+        assert (
+            response.status_code == 404 and "another key's" in response.json()["error"]["message"]
+        )
+    theirs = await http.post(
+        "/v1/ask", json={"question": "And?", "session_id": mine["session_id"]}, headers=other
+    )
+    assert theirs.status_code == 404 and theirs.json()["error"]["param"] == "session_id"
+
+
+async def test_cancel_a_run(http: httpx.AsyncClient) -> None:
+    done = (await http.post("/v1/ask", json={"question": "What is Hubble?"})).json()
+    cancelled = await http.post(f"/v1/runs/{done['id']}/cancel")
+    assert cancelled.status_code == 200 and cancelled.json()["status"] == "completed"  # too late
+
+
+def openai_client(hx: Stack, key: int = 0) -> openai.AsyncOpenAI:
+    return openai.AsyncOpenAI(base_url=f"{hx.gateway}/v1", api_key=hx.keys[key], max_retries=0)
+
+
+async def test_openai_sdk_models_and_a_completion_with_reasoning(hx: Stack) -> None:
+    client = openai_client(hx)
+    models = await client.models.list()
+    assert [m.id for m in models.data] == ["hypereyes"]
+    completion = await client.chat.completions.create(
+        model="hypereyes",
+        messages=[
+            {"role": "system", "content": "You are helpful."},
+            {
+                "role": "user",
+                "content": [
+                    {"type": "text", "text": MOSAIC.question},
+                    {"type": "image_url", "image_url": {"url": data_url()}},
+                ],
+            },
+        ],
+    )
+    message = completion.choices[0].message
+    assert message.content and completion.choices[0].finish_reason == "stop"
+    reasoning = (message.model_extra or {})["reasoning_content"]
+    assert "→ image_search: 2 regions of img_0" in reasoning and "img_1:" in reasoning
+    assert completion.usage is not None and completion.usage.total_tokens > 0
+    extra = completion.model_extra or {}
+    assert extra["hypereyes"]["tool_rounds"] == 2 and extra["hypereyes"]["run_id"]
+    await client.close()
+
+
+async def test_openai_sdk_streams_reasoning_then_content_then_usage(hx: Stack) -> None:
+    client = openai_client(hx)
+    stream = await client.chat.completions.create(
+        model="hypereyes",
+        messages=[
+            {
+                "role": "user",
+                "content": [
+                    {"type": "text", "text": MOSAIC.question},
+                    {"type": "image_url", "image_url": {"url": f"{hx.images}/two_people.jpg"}},
+                ],
+            }
+        ],
+        stream=True,
+        stream_options={"include_usage": True},
+    )
+    reasoning, content, finish, usage = "", "", None, None
+    async for chunk in stream:
+        if chunk.usage is not None:
+            usage = chunk.usage
+        for choice in chunk.choices:
+            delta = choice.delta
+            reasoning += (delta.model_extra or {}).get("reasoning_content") or ""
+            content += delta.content or ""
+            finish = choice.finish_reason or finish
+    assert "image_search" in reasoning and content and finish == "stop"
+    assert usage is not None and usage.prompt_tokens > 0
+    await client.close()
+
+
+async def test_openai_sdk_errors_are_openai_errors(hx: Stack) -> None:
+    client = openai_client(hx)
+    with pytest.raises(openai.BadRequestError, match="`tools` is not supported"):
+        await client.chat.completions.create(
+            model="hypereyes",
+            messages=[{"role": "user", "content": "Hi?"}],
+            tools=[{"type": "function", "function": {"name": "f", "parameters": {}}}],
+        )
+    with pytest.raises(openai.BadRequestError, match="`n` > 1"):
+        await client.chat.completions.create(
+            model="hypereyes", messages=[{"role": "user", "content": "Hi?"}], n=2
+        )
+    with pytest.raises(openai.NotFoundError, match="does not exist"):
+        await client.chat.completions.create(
+            model="gpt-4o", messages=[{"role": "user", "content": "Hi?"}]
+        )
+    bad = openai.AsyncOpenAI(base_url=f"{hx.gateway}/v1", api_key="wrong", max_retries=0)
+    with pytest.raises(openai.AuthenticationError):
+        await bad.models.list()
+    await client.close()
+    await bad.close()
+
+
+async def test_health_metrics_and_the_openapi_document(hx: Stack) -> None:
+    async with httpx.AsyncClient(base_url=hx.gateway) as c:
+        assert (await c.get("/healthz")).status_code == 200
+        ready = await c.get("/readyz")
+        assert ready.status_code == 200 and ready.json()["workers"] == 1
+        metrics = (await c.get("/metrics")).text
+        assert 'hypereyes_gateway_requests_total{code="200",route="/v1/ask"}' in metrics
+        spec = (await c.get("/openapi.json")).json()
+    ask = spec["paths"]["/v1/ask"]["post"]
+    assert set(ask["requestBody"]["content"]) == {"application/json", "multipart/form-data"}
+    assert {"/v1/runs/{run_id}", "/v1/runs/{run_id}/events", "/v1/chat/completions"} <= set(
+        spec["paths"]
+    )

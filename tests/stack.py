@@ -1,0 +1,106 @@
+"""The whole stack as real processes, for end-to-end tests and the gateway benchmark:
+a private Redis, the search adapter (demo corpus), policy-sim, a worker and the gateway,
+plus a local HTTP server of the demo images (image URLs)."""
+
+import contextlib
+import functools
+import http.server
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+from hypereyes.supervisor import Process, free_port, redis_server
+from hypereyes_gateway.auth import digest
+from tests.procs import (
+    ROOT,
+    start_gateway,
+    start_policy_sim,
+    start_search_adapter,
+    start_worker,
+)
+
+KEYS = ("hx-test-key-one", "hx-test-key-two")
+
+
+@dataclass
+class Stack:
+    redis_url: str
+    gateway: str
+    images: str
+    """Base URL of the demo images, by a host name the gateway allows (`localhost`)."""
+    images_port: int
+    keys: tuple[str, ...] = KEYS
+    procs: list[Process] = field(default_factory=list)
+
+    def headers(self, key: int = 0) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.keys[key]}"}
+
+
+class _Images(http.server.SimpleHTTPRequestHandler):
+    def do_GET(self) -> None:
+        if self.path.startswith("/to-loopback"):  # a redirect to an address not allowed
+            self.send_response(302)
+            self.send_header(
+                "Location", f"http://127.0.0.1:{self.server.server_port}/two_people.jpg"
+            )
+            self.end_headers()
+            return
+        super().do_GET()
+
+    def log_message(self, format: str, *args: object) -> None:
+        return None
+
+
+@contextlib.contextmanager
+def image_server() -> Iterator[int]:
+    port = free_port()
+    handler = functools.partial(_Images, directory=str(ROOT / "demo"))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield port
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+@contextlib.contextmanager
+def stack(
+    *, sim_env: dict[str, str] | None = None, **gateway_env: str | int | float
+) -> Iterator[Stack]:
+    with redis_server() as redis_url, image_server() as images_port:
+        procs: list[Process] = []
+        try:
+            adapter, adapter_url = start_search_adapter({"REDIS_URL": redis_url})
+            procs.append(adapter)
+            sim, sim_url = start_policy_sim(sim_env or {})
+            procs.append(sim)
+            worker, _ = start_worker(
+                {
+                    "REDIS_URL": redis_url,
+                    "POLICY_URL": f"{sim_url}/v1",
+                    "SEARCH_URL": adapter_url,
+                    "ORCH_HEARTBEAT_S": "0.2",
+                }
+            )
+            procs.append(worker)
+            gateway, gateway_url = start_gateway(
+                {
+                    "REDIS_URL": redis_url,
+                    "HYPEREYES_API_KEYS": ",".join(digest(k) for k in KEYS),
+                    "GATEWAY_URL_ALLOWLIST": "localhost",
+                    **{k: str(v) for k, v in gateway_env.items()},
+                }
+            )
+            procs.append(gateway)
+            yield Stack(
+                redis_url,
+                gateway_url,
+                f"http://localhost:{images_port}",
+                images_port,
+                procs=procs,
+            )
+        finally:
+            for proc in reversed(procs):
+                proc.stop()
