@@ -41,7 +41,7 @@ class _Images(http.server.SimpleHTTPRequestHandler):
         if self.path.startswith("/to-loopback"):  # a redirect to an address not allowed
             self.send_response(302)
             self.send_header(
-                "Location", f"http://127.0.0.1:{self.server.server_port}/two_people.jpg"
+                "Location", f"http://127.0.0.1:{self.server.server_address[1]}/two_people.jpg"
             )
             self.end_headers()
             return
