@@ -40,9 +40,8 @@ class _Images(http.server.SimpleHTTPRequestHandler):
     def do_GET(self) -> None:
         if self.path.startswith("/to-loopback"):  # a redirect to an address not allowed
             self.send_response(302)
-            self.send_header(
-                "Location", f"http://127.0.0.1:{self.server.server_address[1]}/two_people.jpg"
-            )
+            port = self.headers.get("Host", "").rpartition(":")[2]
+            self.send_header("Location", f"http://127.0.0.1:{port}/two_people.jpg")
             self.end_headers()
             return
         super().do_GET()
