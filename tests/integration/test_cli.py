@@ -1,6 +1,5 @@
 """`hypereyes up`, the command behind `make up`, as a user runs it."""
 
-import json
 import os
 import shlex
 import signal
@@ -8,6 +7,7 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -17,53 +17,65 @@ HYPEREYES = [sys.executable, "-m", "hypereyes.cli"]
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_up_serves_search_and_runs_and_stops_cleanly_on_ctrl_c(
-    redis_url: str, tmp_path: Path
-) -> None:
-    port, policy_port, worker_port = free_port(), free_port(), free_port()
+def other_ports(*names: str) -> list[str]:
+    return [flag for name in names for flag in (f"--{name}-port", str(free_port()))]
+
+
+def run(argv: list[str], **kwargs: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(  # noqa: PLW1510 (callers assert the exit status)
+        argv, capture_output=True, text=True, timeout=60, cwd=ROOT, **kwargs
+    )
+
+
+def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_path: Path) -> None:
+    ports = {name: free_port() for name in ("search", "policy", "worker", "gateway")}
     out = (tmp_path / "out.txt").open("w+")
-    ports = ["--search-port", str(port), "--policy-port", str(policy_port)]
+    flags = [f for name, port in ports.items() for f in (f"--{name}-port", str(port))]
+    env = {k: v for k, v in os.environ.items() if k != "HYPEREYES_API_KEYS"}
     proc = subprocess.Popen(
-        [*HYPEREYES, "up", *ports, "--worker-port", str(worker_port)],
-        env={**os.environ, "REDIS_URL": redis_url},
+        [*HYPEREYES, "up", *flags],
+        env={**env, "REDIS_URL": redis_url},
         stdout=out,
         stderr=subprocess.STDOUT,
+        cwd=ROOT,
     )
-    url = f"http://127.0.0.1:{port}"
+    gateway = f"http://127.0.0.1:{ports['gateway']}"
     try:
         wait_until(
             lambda: "Ctrl-C stops everything" in Path(out.name).read_text(),
-            timeout_s=60,
+            timeout_s=90,
             what="hypereyes up to be ready",
         )
         printed = Path(out.name).read_text()
-        assert f"search adapter: {url}" in printed
-        assert f"policy simulator: http://127.0.0.1:{policy_port}" in printed
-        models = httpx.get(f"http://127.0.0.1:{policy_port}/v1/models").json()
-        assert models["data"][0]["id"] == "hypereyes-policy-sim"
-        assert f"curl -s {url}/v1/search" in printed
-        body = {"entries": [{"text": "first woman to command a Space Shuttle"}], "top_k": 3}
-        items = httpx.post(f"{url}/v1/search", json=body).json()["results"][0]["items"]
-        assert items[0]["url"] == "https://en.wikipedia.org/wiki/Eileen_Collins"
-        assert f"orchestrator worker: http://127.0.0.1:{worker_port}" in printed
-        # The printed run example, as a user pastes it: through Redis to the worker.
-        example = printed.split("a run, through the worker:\n", 1)[1].split("\nCtrl-C")[0]
-        argv = shlex.split(example.replace("\\\n", " ").replace(".venv/bin/python", sys.executable))
-        submitted = subprocess.run(  # noqa: PLW1510 (the exit status is asserted)
-            argv,
-            env={**os.environ, "REDIS_URL": redis_url},
-            capture_output=True,
-            text=True,
-            timeout=60,
-            cwd=ROOT,
-        )
-        assert submitted.returncode == 0, submitted.stderr
-        assert json.loads(submitted.stdout)["status"] == "completed"
-        assert "run.started" in submitted.stderr and "run.finished" in submitted.stderr
+        for name in ("search adapter", "policy simulator", "orchestrator worker", "gateway"):
+            assert f"{name}: http://127.0.0.1:" in printed
+        key = printed.split("development API key: ", 1)[1].split()[0]
+        assert (ROOT / ".hypereyes/dev_api_key").read_text().strip() == key
+        # The printed curl, as httpx sends it (no curl binary needed).
+        assert f"curl -s {gateway}/v1/ask -H 'Authorization: Bearer {key}'" in printed
+        with (ROOT / "demo/two_people.jpg").open("rb") as image:
+            answer = httpx.post(
+                f"{gateway}/v1/ask",
+                headers={"Authorization": f"Bearer {key}"},
+                files={"image": image},
+                data={"question": "Who are the two people in this picture?"},
+                timeout=60,
+            ).json()
+        assert answer["status"] == "completed" and answer["tool_rounds"] == 2
+        # The printed `hypereyes ask` and openai examples, run as printed.
+        ask_line = next(line for line in printed.splitlines() if "hypereyes ask " in line)
+        argv = shlex.split(ask_line.replace(".venv/bin/hypereyes", ""))
+        asked = run([*HYPEREYES, *argv, "--url", gateway], env=env)
+        assert asked.returncode == 0, asked.stderr
+        assert "[turn 1]" in asked.stdout and "completed · " in asked.stdout
+        snippet = printed.split("<<'PY'\n", 1)[1].split("\nPY", 1)[0]
+        replied = run([sys.executable, "-"], input=snippet, env=env)
+        assert replied.returncode == 0, replied.stderr
+        assert replied.stdout.strip()
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=30) == 0
-    for freed in (port, policy_port, worker_port):  # the children are gone with it
+    for freed in ports.values():  # the children are gone with it
         assert port_is_free("127.0.0.1", freed)
 
 
@@ -73,7 +85,13 @@ def test_up_reports_a_taken_port(redis_url: str) -> None:
         taken.listen()
         port = taken.getsockname()[1]
         result = subprocess.run(
-            [*HYPEREYES, "up", "--search-port", str(port), "--policy-port", str(free_port())],
+            [
+                *HYPEREYES,
+                "up",
+                "--search-port",
+                str(port),
+                *other_ports("policy", "worker", "gateway"),
+            ],
             env={**os.environ, "REDIS_URL": redis_url},
             capture_output=True,
             check=False,
@@ -87,7 +105,7 @@ def test_up_reports_a_taken_port(redis_url: str) -> None:
 
 def test_up_reports_an_unreachable_redis() -> None:
     result = subprocess.run(
-        [*HYPEREYES, "up", "--search-port", str(free_port()), "--policy-port", str(free_port())],
+        [*HYPEREYES, "up", *other_ports("search", "policy", "worker", "gateway")],
         env={**os.environ, "REDIS_URL": f"redis://127.0.0.1:{free_port()}/0"},
         capture_output=True,
         check=False,

@@ -1,0 +1,132 @@
+"""`hypereyes ask IMAGE "QUESTION"`: ask the gateway and watch the run live.
+
+Each round's reasoning, the regions and queries it searched and what came back, then
+the answer with its tokens, rounds and latency; `--json` prints the final answer object
+for scripts instead. The key comes from `--key`, `HYPEREYES_API_KEY`, or the development
+key `hypereyes up` made.
+"""
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, TextIO
+
+import httpx
+
+from hypereyes.protocol.actions import parse_turn
+from hypereyes.up import DEV_KEY_FILE
+
+
+class AskError(Exception):
+    """What went wrong, for the user."""
+
+
+def api_key(explicit: str | None) -> str:
+    key = explicit or os.environ.get("HYPEREYES_API_KEY")
+    if key:
+        return key
+    if DEV_KEY_FILE.exists():
+        return DEV_KEY_FILE.read_text().strip()
+    raise AskError("no API key: pass --key, set HYPEREYES_API_KEY, or run `hypereyes up` here")
+
+
+def ask(
+    url: str,
+    key: str,
+    images: list[Path],
+    question: str,
+    *,
+    session: str | None = None,
+    as_json: bool = False,
+    out: TextIO = sys.stdout,
+) -> dict[str, Any]:
+    """Stream one run from the gateway, printing it as it goes; returns the final answer."""
+    files = [("image", (p.name, _read(p), "application/octet-stream")) for p in images]
+    form = {"question": question, "options": json.dumps({"stream": True})}
+    if session:
+        form["session_id"] = session
+    headers = {"Authorization": f"Bearer {key}", "Accept": "text/event-stream"}
+    final: dict[str, Any] = {}
+    try:
+        with httpx.stream(
+            "POST",
+            f"{url.rstrip('/')}/v1/ask",
+            data=form,
+            files=files,
+            headers=headers,
+            timeout=httpx.Timeout(30, read=None),
+        ) as response:
+            if response.status_code != 200:
+                response.read()
+                raise AskError(_error(response))
+            for kind, data in _events(response.iter_lines()):
+                if kind == "run.finished":
+                    final = data
+                elif not as_json:
+                    _show(kind, data, out)
+    except httpx.HTTPError as exc:
+        raise AskError(f"the gateway at {url} can't be reached ({type(exc).__name__})") from None
+    if as_json:
+        print(json.dumps(final, ensure_ascii=False, indent=2), file=out)
+    else:
+        _summary(final, out)
+    return final
+
+
+def _read(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise AskError(f"{path}: {exc.strerror}") from None
+
+
+def _error(response: httpx.Response) -> str:
+    try:
+        message = response.json()["error"]["message"]
+    except (ValueError, KeyError, TypeError):
+        message = response.text[:200]
+    return f"the gateway refused ({response.status_code}): {message}"
+
+
+def _events(lines: Any) -> Any:
+    kind, data = None, None
+    for line in lines:
+        if line.startswith("event: "):
+            kind = line[7:]
+        elif line.startswith("data: "):
+            data = json.loads(line[6:])
+        elif not line and kind and data is not None:
+            yield kind, data
+            kind, data = None, None
+
+
+def _show(kind: str, data: dict[str, Any], out: TextIO) -> None:
+    if kind == "model.output":
+        turn = parse_turn(str(data.get("text", "")))
+        print(f"\n[turn {data.get('turn', 0) + 1}] {(turn.reason or '').strip()}", file=out)
+        for call in turn.tool_calls:
+            print(f"  → {call.name} {json.dumps(call.arguments, ensure_ascii=False)}", file=out)
+    elif kind == "tool.finished":
+        for search in data.get("searches", []):
+            found = (
+                f"failed: {search['error']}"
+                if search.get("error")
+                else f"{search['items']} results"
+            )
+            print(f"    {search['target']}: {found}", file=out)
+    elif kind == "error":
+        print(f"error: {data.get('message')}", file=out)
+    out.flush()
+
+
+def _summary(final: dict[str, Any], out: TextIO) -> None:
+    print(f"\n{final.get('answer') or '(no answer: ' + str(final.get('error')) + ')'}", file=out)
+    usage, latency = final.get("usage") or {}, final.get("latency_ms") or {}
+    print(
+        f"\n{final.get('status')} · {usage.get('total_tokens', 0):,} tokens "
+        f"({usage.get('prompt_tokens', 0):,} prompt, {usage.get('completion_tokens', 0):,} "
+        f"completion) · {final.get('tool_rounds', 0)} rounds, {final.get('tool_invocations', 0)} "
+        f"searches · {latency.get('total', 0) / 1000:.1f} s · session {final.get('session_id')}",
+        file=out,
+    )
