@@ -66,7 +66,10 @@ def image_server() -> Iterator[int]:
 
 @contextlib.contextmanager
 def stack(
-    *, sim_env: dict[str, str] | None = None, **gateway_env: str | int | float
+    *,
+    sim_env: dict[str, str] | None = None,
+    worker_env: dict[str, str] | None = None,
+    **gateway_env: str | int | float,
 ) -> Iterator[Stack]:
     with redis_server() as redis_url, image_server() as images_port:
         procs: list[Process] = []
@@ -81,6 +84,7 @@ def stack(
                     "POLICY_URL": f"{sim_url}/v1",
                     "SEARCH_URL": adapter_url,
                     "ORCH_HEARTBEAT_S": "0.2",
+                    **(worker_env or {}),
                 }
             )
             procs.append(worker)

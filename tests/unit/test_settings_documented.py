@@ -5,6 +5,7 @@ from pathlib import Path
 import pytest
 
 from hypereyes.settings import ServiceSettings
+from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_search.settings import SearchSettings
@@ -13,7 +14,8 @@ README = (Path(__file__).parents[2] / "README.md").read_text()
 
 
 @pytest.mark.parametrize(
-    "settings", [ServiceSettings, SearchSettings, SimSettings, OrchestratorSettings]
+    "settings",
+    [ServiceSettings, SearchSettings, SimSettings, OrchestratorSettings, GatewaySettings],
 )
 def test_every_setting_is_in_the_readme(settings: type[ServiceSettings]) -> None:
     missing = [name for name in settings.model_fields if f"| `{name}` |" not in README]

@@ -1,0 +1,72 @@
+"""Per-key limits and admission, decided before anything is queued: a one-run worker with
+a slow policy, a gateway allowing 1 run per key, a backlog of 1 and 3 requests a minute."""
+
+import asyncio
+import base64
+from collections.abc import AsyncIterator, Iterator
+
+import httpx
+import pytest
+from redis.asyncio import Redis
+
+from demo.mosaics import HERE, MOSAICS
+from hypereyes_orchestrator.client import OrchestratorClient
+from tests.stack import Stack, stack
+from tests.waits import eventually
+
+
+@pytest.fixture(scope="module")
+def hx() -> Iterator[Stack]:
+    with stack(
+        sim_env={"SIM_TTFT_MS": "1500"},
+        worker_env={"ORCH_CONCURRENCY": "1"},
+        GATEWAY_MAX_CONCURRENT_RUNS=1,
+        GATEWAY_MAX_BACKLOG=1,
+        GATEWAY_RATE_LIMIT_RPM=3,
+    ) as running:
+        yield running
+
+
+@pytest.fixture
+async def runs(hx: Stack) -> AsyncIterator[OrchestratorClient]:
+    redis = Redis.from_url(hx.redis_url)
+    yield OrchestratorClient(redis)
+    await redis.aclose()
+
+
+async def test_limits_answer_429_with_retry_after_and_queue_nothing(
+    hx: Stack, runs: OrchestratorClient
+) -> None:
+    image = base64.b64encode((HERE / MOSAICS[0].file).read_bytes()).decode()
+    body = {"question": MOSAICS[0].question, "images": [{"data": image}]}
+    async with httpx.AsyncClient(base_url=hx.gateway, timeout=60) as http:
+        one, two = hx.headers(0), hx.headers(1)
+        first = asyncio.create_task(http.post("/v1/ask", json=body, headers=one))
+
+        async def running() -> bool:
+            return (await runs.backlog()).running == 1
+
+        await eventually(running, timeout_s=30, what="the first run to start")
+        # Key one has a run going: its limit of 1 run at once.
+        busy = await http.post("/v1/ask", json=body, headers=one)
+        assert busy.status_code == 429 and "runs at once" in busy.json()["error"]["message"]
+        assert int(busy.headers["retry-after"]) >= 1
+        # Key two queues one run behind it: the backlog is then full for everyone.
+        second = asyncio.create_task(http.post("/v1/ask", json=body, headers=two))
+
+        async def waiting() -> bool:
+            return (await runs.backlog()).waiting == 1
+
+        await eventually(waiting, timeout_s=30, what="the second run to wait")
+        full = await http.post("/v1/ask", json=body, headers=two)
+        assert full.status_code == 429 and "busy" in full.json()["error"]["message"]
+        assert full.headers["retry-after"] == "5"
+        # Key two's third request this minute is its last; the fourth is refused by its
+        # rate, before its body is even looked at.
+        assert (await http.post("/v1/ask", json={"question": ""}, headers=two)).status_code == 422
+        over = await http.post("/v1/ask", json={"question": ""}, headers=two)
+        assert over.status_code == 429 and "requests per minute" in over.json()["error"]["message"]
+        assert int(over.headers["retry-after"]) >= 1
+        assert (await runs.backlog()).waiting == 1  # nothing more was queued
+        finished = [(await first).json(), (await second).json()]
+    assert [f["status"] for f in finished] == ["completed", "completed"]
