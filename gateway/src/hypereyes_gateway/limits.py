@@ -32,7 +32,7 @@ local tat = math.max(tonumber(redis.call('GET', KEYS[1]) or 0), now)
 local new_tat = tat + interval
 local allowed_at = new_tat - burst * interval
 if allowed_at > now then return {0, allowed_at - now} end
-redis.call('SET', KEYS[1], new_tat, 'PX', new_tat - now)
+redis.call('SET', KEYS[1], new_tat, 'PX', math.max(1, math.ceil(new_tat - now)))
 return {1, 0}
 """
 )
