@@ -29,3 +29,4 @@ lint: env
 bench: env
 	PYTHONPATH=. .venv/bin/python tool-adapters/search/bench/bench_search.py
 	PYTHONPATH=. .venv/bin/python services/orchestrator/bench/bench_orchestrator.py
+	PYTHONPATH=. .venv/bin/python gateway/bench/bench_gateway.py
