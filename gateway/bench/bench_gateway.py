@@ -72,7 +72,7 @@ async def level(
 
 async def run(args: argparse.Namespace, url: str, headers: dict[str, str]) -> None:
     image = base64.b64encode((HERE / MOSAICS[0].file).read_bytes()).decode()
-    bodies = {
+    bodies: dict[str, dict[str, object]] = {
         "text": {"question": TEXT_QUESTION},
         "mosaic": {"question": MOSAICS[0].question, "images": [{"data": image}]},
     }
@@ -89,8 +89,11 @@ def main() -> None:
     parser.add_argument("--per-client", type=int, default=20, help="requests per client")
     args = parser.parse_args()
     sys.stdout.reconfigure(line_buffering=True)  # type: ignore[union-attr]
-    limits = {"GATEWAY_RATE_LIMIT_RPM": 1_000_000, "GATEWAY_MAX_CONCURRENT_RUNS": 1000}
-    with stack(worker_env={"ORCH_CONCURRENCY": "64"}, **limits) as hx:
+    with stack(
+        worker_env={"ORCH_CONCURRENCY": "64"},
+        GATEWAY_RATE_LIMIT_RPM=1_000_000,
+        GATEWAY_MAX_CONCURRENT_RUNS=1000,
+    ) as hx:
         asyncio.run(run(args, hx.gateway, hx.headers()))
 
 

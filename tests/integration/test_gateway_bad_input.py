@@ -2,20 +2,21 @@
 right 4xx, a JSON error whose message says what to change (no stack trace), and nothing
 is left behind: no run queued or created, no image, session or run slot stored.
 
-One table, one row per request; `Known` holds the keys that the setup steps made on
-purpose (another key's run), so that every row checks that it added none."""
+One table, one row per request. Each row compares what Redis holds before and after its
+request (runs and their events, sessions, images, run slots), so that a row marked as a
+known bug (which may queue a run) can't fail the rows after it."""
 
 import base64
 import functools
+import hashlib
 import io
 import json
 from collections.abc import AsyncIterator, Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import httpx
 import pytest
-import redis
 from PIL import Image
 from redis.asyncio import Redis
 
@@ -23,38 +24,21 @@ from hypereyes_orchestrator.client import OrchestratorClient
 from tests.stack import Stack, stack
 
 QUESTION = "Who is in the picture?"
-IMAGE_LIMIT = 10_000_000
 BODY_LIMIT = 20_000_000
 STORED = ("hx:run:*", "hx:session:*", "hx:img:*", "hx:limit:runs:*")
 """Runs (and their events), sessions, images and run slots: what a refusal must not leave."""
-
-
-@dataclass
-class Known:
-    """Keys the setup steps created on purpose; a row may add none."""
-
-    keys: set[str] = field(default_factory=set)
 
 
 @pytest.fixture(scope="module")
 def hx() -> Iterator[Stack]:
     # Rows that reach the gateway's checks count against the per-minute limit: lift it, so
     # that every row meets the check it is about rather than a 429.
-    with stack(GATEWAY_RATE_LIMIT_RPM=100_000) as running:
+    with stack(GATEWAY_RATE_LIMIT_RPM=60_000) as running:
         yield running
 
 
 @pytest.fixture(scope="module")
-def known() -> Known:
-    return Known()
-
-
-def stored_keys(client: "redis.Redis") -> set[str]:
-    return {k.decode() for pattern in STORED for k in client.scan_iter(match=pattern)}
-
-
-@pytest.fixture(scope="module")
-def other_run(hx: Stack, known: Known) -> str:
+def other_run(hx: Stack) -> str:
     """A finished run of the second key (a chat completion: it keeps no session)."""
     body = {"model": "hypereyes", "messages": [{"role": "user", "content": "What is Hubble?"}]}
     response = httpx.post(
@@ -62,9 +46,6 @@ def other_run(hx: Stack, known: Known) -> str:
     )
     assert response.status_code == 200, response.text
     run_id: str = response.json()["hypereyes"]["run_id"]
-    client = redis.Redis.from_url(hx.redis_url)
-    known.keys |= stored_keys(client)
-    client.close()
     return run_id
 
 
@@ -138,6 +119,10 @@ def data_url(data: bytes, mime: str = "image/jpeg") -> str:
     return f"data:{mime};base64,{b64(data)}"
 
 
+async def stored(redis: Redis) -> set[str]:
+    return {k.decode() for p in STORED async for k in redis.scan_iter(match=p)}
+
+
 # The table
 
 Json = Callable[[Stack], Any]
@@ -180,7 +165,12 @@ def options(**values: Any) -> Req:
 
 
 def form(files: Files | None = None, **fields: str) -> Req:
-    return Req(files=files or (lambda: []), form=fields)
+    """A multipart form; with a good image unless `files` (a refusal must not store it)."""
+    return Req(files=files or upload("good.jpg", jpeg, "image/jpeg"), form=fields)
+
+
+def authed(auth: str | None) -> Req:
+    return replace(ask(), auth=auth)
 
 
 def chat(*messages: dict[str, Any], model: str = "hypereyes", **extra: Any) -> Req:
@@ -223,247 +213,207 @@ def upload(name: str, data: Callable[[], bytes], mime: str, *, count: int = 1) -
     return lambda: [("image", (name, data(), mime))] * count
 
 
-CHAT_BUG = (
-    "chat.py:120 hands the request to Gateway.submit, whose InputError (inputs.py:26) is a "
-    "422; every other refusal of /v1/chat/completions is a 400, as OpenAI's are"
-)
-
 CASES = [
     # Authorization
-    pytest.param(ask(), Req(auth=None), 401, "Authorization: Bearer <key>", id="no-authorization"),
-    pytest.param(ask(), Req(auth="Bearer hx-wrong-key"), 401, "valid API key", id="wrong-key"),
-    pytest.param(
-        ask(), Req(auth="Basic aHgtdGVzdC1rZXktb25lOg=="), 401, "Bearer <key>", id="basic-auth"
-    ),
-    pytest.param(ask(), Req(auth="Bearer "), 401, "Bearer <key>", id="bearer-without-key"),
-    pytest.param(ask(), Req(auth="hx-test-key-one"), 401, "Bearer <key>", id="key-without-scheme"),
+    pytest.param(authed(None), 401, "Authorization: Bearer <key>", id="no-authorization"),
+    pytest.param(authed("Bearer hx-wrong-key"), 401, "valid API key", id="wrong-key"),
+    pytest.param(authed("Basic aHgtdGVzdC1rZXktb25lOg=="), 401, "Bearer <key>", id="basic-auth"),
+    pytest.param(authed("Bearer"), 401, "Bearer <key>", id="bearer-without-key"),
+    pytest.param(authed("hx-test-key-one"), 401, "Bearer <key>", id="key-without-scheme"),
     # The body
-    pytest.param(Req(content=lambda: b""), None, 422, "not valid JSON", id="empty-body"),
-    pytest.param(Req(content=lambda: b"{question: hi"), None, 422, "not valid JSON", id="not-json"),
+    pytest.param(Req(content=lambda: b""), 422, "not valid JSON", id="empty-body"),
+    pytest.param(Req(content=lambda: b"{question: hi"), 422, "not valid JSON", id="not-json"),
     pytest.param(
-        Req(content=lambda: b'{"question": "\xff\xfe"}'), None, 422, "not valid JSON", id="not-utf8"
+        Req(content=lambda: b'{"question": "\xff\xfe"}'), 422, "not valid JSON", id="not-utf8"
     ),
     pytest.param(
         Req(json=lambda _: [{"question": QUESTION}]),
-        None,
         422,
-        "must be a JSON object",
+        "body: Input should be an object",
         id="json-array",
-        marks=pytest.mark.xfail(
-            strict=True,
-            reason="app.py:239 `_invalid` answers 'body: Input should be a valid dictionary or "
-            "instance of AskRequest' (an internal class name), unlike validation_message",
-        ),
     ),
     pytest.param(
         Req(json=lambda _: {"question": QUESTION}, content_type="text/plain"),
-        None,
         415,
         "Content-Type: application/json",
         id="text-plain",
     ),
     pytest.param(
         Req(content=lambda: b"<ask><question>hi</question></ask>", content_type="application/xml"),
-        None,
         415,
         "Content-Type: application/json",
         id="xml",
     ),
     pytest.param(
         Req(content=lambda: b'{"question": "hi"}', content_type=""),
-        None,
         415,
         "multipart/form-data",
         id="no-content-type",
     ),
     pytest.param(
-        Req(chunks=chunked_over_body_limit), None, 413, "20,000,000 bytes", id="chunked-over-20mb"
+        Req(chunks=chunked_over_body_limit), 413, "20,000,000 bytes", id="chunked-over-20mb"
     ),
-    pytest.param(Req(content=over_body_limit), None, 413, "20,000,000 bytes", id="body-over-20mb"),
+    pytest.param(Req(content=over_body_limit), 413, "20,000,000 bytes", id="body-over-20mb"),
     # The question
-    pytest.param(Req(json=lambda _: {}), None, 422, "question: Field required", id="no-question"),
-    pytest.param(ask(question=""), None, 422, "the question is empty", id="empty-question"),
-    pytest.param(ask(question=" \n\t "), None, 422, "the question is empty", id="blank-question"),
+    pytest.param(Req(json=lambda _: {}), 422, "question: Field required", id="no-question"),
+    pytest.param(ask(question=""), 422, "the question is empty", id="empty-question"),
     pytest.param(
-        ask(question="x" * 4001), None, 422, "4,001 characters; the limit is 4,000", id="4001-chars"
+        replace(
+            ask(question="", options={"stream": True}), headers={"Accept": "text/event-stream"}
+        ),
+        422,
+        "the question is empty",
+        id="empty-question-streamed",
+    ),
+    pytest.param(ask(question=" \n\t "), 422, "the question is empty", id="blank-question"),
+    pytest.param(
+        ask(question="x" * 4001), 422, "4,001 characters; the limit is 4,000", id="4001-chars"
     ),
     pytest.param(
         Req(json=lambda _: {"question": 42}),
-        None,
         422,
         "question: Input should be a valid string",
         id="question-a-number",
     ),
     pytest.param(
         Req(json=lambda _: {"question": None}),
-        None,
         422,
         "question: Input should be a valid str",
         id="question-null",
     ),
-    pytest.param(ask(model="gpt-4o"), None, 422, "model: Extra inputs", id="unknown-field"),
+    pytest.param(ask(model="gpt-4o"), 422, "model: Extra inputs", id="unknown-field"),
     # Options
-    pytest.param(options(beam=4), None, 422, "options.beam: Extra inputs", id="unknown-option"),
-    pytest.param(options(max_turns=0), None, 422, "options.max_turns", id="max-turns-0"),
+    pytest.param(options(beam=4), 422, "options.beam: Extra inputs", id="unknown-option"),
+    pytest.param(options(max_turns=0), 422, "options.max_turns", id="max-turns-0"),
     pytest.param(
         options(max_turns=51),
-        None,
         422,
         "max_turns: Input should be less than or equal to 50",
         id="max-turns-51",
     ),
     pytest.param(
         options(temperature=-1),
-        None,
         422,
         "temperature: Input should be greater than or equal",
         id="temperature-minus-1",
     ),
-    pytest.param(options(temperature=3), None, 422, "less than or equal to 2", id="temperature-3"),
+    pytest.param(options(temperature=3), 422, "less than or equal to 2", id="temperature-3"),
     pytest.param(
         options(timeout_s=0),
-        None,
         422,
         "timeout_s: Input should be greater than 0",
         id="timeout-0",
     ),
-    pytest.param(
-        options(max_tool_calls=50), None, 422, "options.max_tool_calls", id="max-tool-calls-50"
-    ),
+    pytest.param(options(max_tool_calls=50), 422, "options.max_tool_calls", id="max-tool-calls-50"),
     pytest.param(
         options(max_turns="many"),
-        None,
         422,
         "max_turns: Input should be a valid integer",
         id="max-turns-a-string",
     ),
-    pytest.param(options(stream="perhaps"), None, 422, "valid boolean", id="stream-not-a-bool"),
+    pytest.param(options(stream="perhaps"), 422, "valid boolean", id="stream-not-a-bool"),
     pytest.param(
         ask(options="fast"),
-        None,
         422,
         "options: Input should be an object",
         id="options-a-string",
-        marks=pytest.mark.xfail(
-            strict=True,
-            reason="app.py:246 passes pydantic's 'Input should be a valid dictionary or instance "
-            "of AskOptions' through: an internal class name, not what to send",
-        ),
     ),
     # Images
-    pytest.param(
-        ask(*[{"data": b64(png())}] * 9), None, 422, "9 images; the limit is 8", id="9-images"
-    ),
+    pytest.param(ask(*[{"data": b64(png())}] * 9), 422, "9 images; the limit is 8", id="9-images"),
     pytest.param(
         Req(json=lambda _: {"question": QUESTION, "images": {"data": b64(png())}}),
-        None,
         422,
-        "images: Input should be a valid list",
+        "images: Input should be a valid array",
         id="images-not-a-list",
     ),
     pytest.param(
         ask({"url": "http://localhost/x.jpg", "data": "AAAA"}),
-        None,
         422,
         "exactly one of `url` and `data`",
         id="url-and-data",
     ),
-    pytest.param(ask({}), None, 422, "exactly one of `url` and `data`", id="neither-url-nor-data"),
-    pytest.param(ask({"data": "not base64!"}), None, 422, "not valid base64", id="bad-base64"),
+    pytest.param(ask({}), 422, "exactly one of `url` and `data`", id="neither-url-nor-data"),
+    pytest.param(ask({"data": "not base64!"}), 422, "not valid base64", id="bad-base64"),
     pytest.param(
         ask({"data": "data:image/png,hello"}),
-        None,
         422,
         "a data URL must be base64",
         id="data-url-not-base64",
     ),
-    pytest.param(ask({"data": ""}), None, 422, "the image is empty", id="empty-image"),
-    pytest.param(ask_data(truncated_jpeg), None, 422, "truncated or corrupt", id="truncated-jpeg"),
-    pytest.param(ask_data(polyglot), None, 422, "not an image in an allowed format", id="polyglot"),
+    pytest.param(ask({"data": ""}), 422, "the image is empty", id="empty-image"),
+    pytest.param(ask_data(truncated_jpeg), 422, "truncated or corrupt", id="truncated-jpeg"),
+    pytest.param(ask_data(polyglot), 422, "not an image in an allowed format", id="polyglot"),
     pytest.param(
         ask_data(tiff, "image/tiff"),
-        None,
         422,
         "allowed format (JPEG, PNG, WEBP, GIF, BMP)",
         id="tiff",
     ),
     pytest.param(
         ask_data(bomb, "image/png"),
-        None,
         422,
         "8000×6000 = 48,000,000 pixels; the limit is",
         id="pixel-bomb",
     ),
     pytest.param(
         ask_data(sliver, "image/png"),
-        None,
         422,
         "1×100000; one side may be at most 200 times",
         id="aspect-ratio",
     ),
     pytest.param(
-        ask_data(oversized_jpeg), None, 422, "over the limit of 10,000,000 bytes", id="10.5mb-image"
+        ask_data(oversized_jpeg), 422, "over the limit of 10,000,000 bytes", id="10.5mb-image"
     ),
     # Image URLs
     pytest.param(
         ask_image(lambda s: {"url": loopback(s)}),
-        None,
         422,
         "127.0.0.1: loopback",
         id="url-127.0.0.1",
     ),
     pytest.param(
         ask({"url": "http://169.254.169.254/latest/meta-data/"}),
-        None,
         422,
         "not on the public internet (169.254.169.254: cloud metadata address)",
         id="url-metadata",
     ),
-    pytest.param(
-        ask({"url": "http://[::1]/x"}), None, 422, "::1: loopback", id="url-ipv6-loopback"
-    ),
+    pytest.param(ask({"url": "http://[::1]/x"}), 422, "::1: loopback", id="url-ipv6-loopback"),
     pytest.param(
         ask({"url": "http://[::ffff:10.0.0.1]/x.jpg"}),
-        None,
         422,
         "private address",
         id="url-ipv4-mapped-private",
     ),
     pytest.param(
-        ask({"url": "file:///etc/passwd"}), None, 422, "only http:// and https://", id="url-file"
+        ask({"url": "file:///etc/passwd"}), 422, "only http:// and https://", id="url-file"
     ),
-    pytest.param(ask({"url": "ftp://localhost/x.jpg"}), None, 422, "not ftp:", id="url-ftp"),
+    pytest.param(ask({"url": "ftp://localhost/x.jpg"}), 422, "not ftp:", id="url-ftp"),
     pytest.param(
         ask_image(lambda s: {"url": f"http://user:pw@localhost:{s.images_port}/two_people.jpg"}),
-        None,
         422,
         "must not contain a username or password",
         id="url-credentials",
     ),
     pytest.param(
         ask_image(lambda s: {"url": f"{s.images}/to-loopback"}),
-        None,
         422,
         "redirects to a host that is not on the public internet",
         id="url-redirect-to-loopback",
     ),
     pytest.param(
         ask_image(lambda s: {"url": f"{s.images}/no-such.jpg"}),
-        None,
         422,
         "returned HTTP 404",
         id="url-404",
     ),
     pytest.param(
         ask_image(lambda s: {"url": f"{s.images}/mosaics.py"}),
-        None,
         422,
         "not an image in an allowed format",
         id="url-not-an-image",
     ),
     pytest.param(
         ask({"url": "http://localhost/" + "a" * 2100}),
-        None,
         422,
         "at most 2048 characters",
         id="url-too-long",
@@ -471,45 +421,53 @@ CASES = [
     # Sessions and runs
     pytest.param(
         ask(session_id="sess_000000000000000000000000"),
-        None,
         404,
         "no session 'sess_000000000000000000000000'",
         id="unknown-session",
     ),
     pytest.param(
-        Req(method="GET", path="/v1/runs/{run}"), None, 404, "another key's", id="another-keys-run"
+        Req(method="GET", path="/v1/runs/{run}"), 404, "another key's", id="another-keys-run"
     ),
     pytest.param(
         Req(method="GET", path="/v1/runs/{run}/events"),
-        None,
         404,
         "another key's",
         id="another-keys-events",
     ),
     pytest.param(
         Req(method="POST", path="/v1/runs/{run}/cancel"),
-        None,
         404,
         "another key's",
         id="another-keys-cancel",
     ),
     pytest.param(
+        ask(session_id="../../hx:run:*"), 404, "no session '../../hx:run:*'", id="hostile-session"
+    ),
+    pytest.param(
+        Req(method="GET", path="/v1/runs/{run}?trajectory=maybe", auth=1),
+        422,
+        "trajectory: Input should be a valid boolean",
+        id="trajectory-not-a-bool",
+    ),
+    pytest.param(
         Req(method="GET", path="/v1/runs/run_nope"),
-        None,
         404,
         "no run 'run_nope'",
         id="unknown-run",
     ),
     pytest.param(
-        Req(method="GET", path="/v1/runs/{run}/events", headers={"Last-Event-ID": "yesterday"}),
-        Req(auth=1),
+        Req(
+            method="GET",
+            path="/v1/runs/{run}/events",
+            headers={"Last-Event-ID": "yesterday"},
+            auth=1,
+        ),
         422,
         "last-event-id",
         id="bad-last-event-id",
     ),
     pytest.param(
-        Req(method="GET", path="/v1/runs/{run}/events?after=0-0;DROP"),
-        Req(auth=1),
+        Req(method="GET", path="/v1/runs/{run}/events?after=0-0;DROP", auth=1),
         422,
         "after",
         id="bad-after",
@@ -517,163 +475,188 @@ CASES = [
     # Multipart forms
     pytest.param(
         form(upload("a.jpg", jpeg, "image/jpeg")),
-        None,
         422,
         "the form has no `question` field",
         id="form-no-question",
     ),
     pytest.param(
         form(upload("notes.txt", lambda: b"just some notes", "text/plain"), question=QUESTION),
-        None,
         422,
         "image[0] (notes.txt): the data is not an image",
         id="form-text-file",
     ),
     pytest.param(
         form(question=QUESTION, image="not a file"),
-        None,
         422,
         "`image` parts must be files",
         id="form-image-not-a-file",
     ),
     pytest.param(
         form(question=QUESTION, options="{max_turns: 3"),
-        None,
         422,
         "`options` is not valid JSON",
         id="form-options-not-json",
     ),
     pytest.param(
         form(question=QUESTION, options='{"max_turns": 0}'),
-        None,
         422,
         "options.max_turns",
         id="form-options-out-of-range",
     ),
     pytest.param(
         form(upload("a.png", png, "image/png", count=9), question=QUESTION),
-        None,
         422,
         "9 images; the limit is 8",
         id="form-9-images",
     ),
     pytest.param(
         form(upload("big.jpg", oversized_jpeg, "image/jpeg"), question=QUESTION),
-        None,
         422,
         "10,500,000 bytes; the limit is 10,000,000",
         id="form-10.5mb-image",
     ),
     pytest.param(
         Req(content=lambda: b"question=hi", content_type="multipart/form-data"),
-        None,
         400,
         "boundary",
         id="form-without-boundary",
     ),
+    pytest.param(
+        form(upload("empty.jpg", lambda: b"", "image/jpeg"), question=QUESTION),
+        422,
+        "image[0] (empty.jpg): the image is empty (0 bytes)",
+        id="form-empty-file",
+    ),
+    pytest.param(
+        Req(
+            files=upload("a.jpg", jpeg, "image/jpeg"),
+            form={"question": QUESTION} | {f"field{n}": "x" for n in range(20)},
+        ),
+        400,
+        "Too many fields. Maximum number of fields is 20",
+        id="form-21-fields",
+    ),
+    pytest.param(
+        form(upload("a.png", png, "image/png", count=52), question=QUESTION),
+        400,
+        "Too many files. Maximum number of files is 51",
+        id="form-52-files",
+    ),
+    pytest.param(
+        Req(
+            files=lambda: [("images", ("a.jpg", jpeg(), "image/jpeg"))], form={"question": QUESTION}
+        ),
+        422,
+        "images",
+        id="form-images-not-image",
+    ),
+    pytest.param(
+        form(
+            lambda: [
+                ("image", ("a.jpg", jpeg(), "image/jpeg")),
+                ("options", ("options.json", b'{"max_turns": 0}', "application/json")),
+            ],
+            question=QUESTION,
+        ),
+        422,
+        "options",
+        id="form-options-as-a-file",
+    ),
     # The OpenAI-compatible API
     pytest.param(
         chat(user(), {"role": "assistant", "content": "Hello."}),
-        None,
         400,
         "the last message must be the user's question",
         id="chat-last-not-user",
     ),
     pytest.param(
         chat({"role": "system", "content": "Be brief."}),
-        None,
         400,
         "the last message must be the user's question",
         id="chat-only-system",
     ),
     pytest.param(
         chat(user(), tools=[{"type": "function", "function": {"name": "f", "parameters": {}}}]),
-        None,
         400,
         "`tools` is not supported",
         id="chat-tools",
     ),
-    pytest.param(chat(user(), n=2), None, 400, "`n` > 1 is not supported", id="chat-n-2"),
+    pytest.param(chat(user(), n=2), 400, "`n` > 1 is not supported", id="chat-n-2"),
     pytest.param(
-        chat(user(), logprobs=True), None, 400, "`logprobs` is not supported", id="chat-logprobs"
+        chat(user(), logprobs=True), 400, "`logprobs` is not supported", id="chat-logprobs"
     ),
-    pytest.param(chat(user(), stop=["\n"]), None, 400, "`stop` is not supported", id="chat-stop"),
+    pytest.param(chat(user(), stop=["\n"]), 400, "`stop` is not supported", id="chat-stop"),
     pytest.param(
         chat(user(), modalities=["text", "audio"]),
-        None,
         400,
         "only the text modality",
         id="chat-audio",
     ),
     pytest.param(
         chat(user(), model="gpt-4o"),
-        None,
         404,
         "the model `gpt-4o` does not exist",
         id="chat-unknown-model",
     ),
-    pytest.param(
-        chat(), None, 400, "messages: List should have at least 1 item", id="chat-no-messages"
-    ),
+    pytest.param(chat(), 400, "messages: List should have at least 1 item", id="chat-no-messages"),
     pytest.param(
         chat({"role": "tool", "content": "42", "tool_call_id": "call_1"}),
-        None,
         400,
         "messages[0].role",
         id="chat-tool-message",
     ),
-    pytest.param(chat(user(), temperature=3), None, 400, "temperature", id="chat-temperature-3"),
-    pytest.param(chat(user(), beam=4), None, 400, "beam: Extra inputs", id="chat-unknown-field"),
+    pytest.param(
+        chat(user(), max_tokens=0),
+        400,
+        "max_tokens: Input should be greater than or equal to 1",
+        id="chat-max-tokens-0",
+    ),
+    pytest.param(
+        chat(user("Which?", *[data_url(png(), "image/png")] * 9)),
+        400,
+        "9 images; the limit is 8",
+        id="chat-9-images",
+    ),
+    pytest.param(chat(user(), temperature=3), 400, "temperature", id="chat-temperature-3"),
+    pytest.param(chat(user(), beam=4), 400, "beam: Extra inputs", id="chat-unknown-field"),
     pytest.param(
         Req(content=lambda: b"{", path="/v1/chat/completions"),
-        None,
         400,
         "not valid JSON",
         id="chat-not-json",
     ),
     pytest.param(
         Req(json=lambda _: [user()], path="/v1/chat/completions"),
-        None,
         400,
         "must be a JSON object",
         id="chat-json-array",
     ),
-    pytest.param(chat(user()), Req(auth="Bearer nope"), 401, "valid API key", id="chat-wrong-key"),
+    pytest.param(
+        replace(chat(user()), auth="Bearer nope"), 401, "valid API key", id="chat-wrong-key"
+    ),
     pytest.param(
         chat_image(loopback),
-        None,
         400,
         "127.0.0.1: loopback",
         id="chat-image-127.0.0.1",
-        marks=pytest.mark.xfail(strict=True, reason=CHAT_BUG),
     ),
     pytest.param(
         chat(user("What is this?", "data:image/png;base64,@@@")),
-        None,
         400,
         "not valid base64",
         id="chat-image-bad-base64",
-        marks=pytest.mark.xfail(strict=True, reason=CHAT_BUG),
     ),
     pytest.param(
         chat(user("   ")),
-        None,
         400,
         "the question is empty",
         id="chat-empty-question",
-        marks=pytest.mark.xfail(strict=True, reason=CHAT_BUG),
     ),
     pytest.param(
         Req(content=over_body_limit, path="/v1/chat/completions"),
-        None,
         413,
         "20,000,000 bytes",
         id="chat-body-over-20mb",
-        marks=pytest.mark.xfail(
-            strict=True,
-            reason="body_limit.py:59 `_refuse` answers {type, message} on every path: no "
-            "OpenAI `param` and `code` on /v1/chat/completions",
-        ),
     ),
 ]
 
@@ -704,34 +687,25 @@ async def send(client: httpx.AsyncClient, hx: Stack, req: Req, run_id: str) -> h
     elif req.files is not None:
         kwargs["files"] = req.files()
         kwargs["data"] = req.form or {}
-        if not kwargs["files"]:  # httpx sends a form without files url-encoded
-            kwargs["files"] = [("unused", ("", b"", "application/octet-stream"))]
     if content_type:
         headers["Content-Type"] = content_type
     path = req.path.format(run=run_id)
     return await client.request(req.method, path, headers=headers, **kwargs)
 
 
-def merged(req: Req, override: Req | None) -> Req:
-    if override is None:
-        return req
-    return Req(**{**req.__dict__, "auth": override.auth})
-
-
-@pytest.mark.parametrize(("req", "override", "status", "fragment"), CASES)
+@pytest.mark.parametrize(("req", "status", "fragment"), CASES)
 async def test_a_bad_request_is_refused_and_leaves_nothing_behind(
     request: pytest.FixtureRequest,
     hx: Stack,
-    known: Known,
     http: httpx.AsyncClient,
     aredis: Redis,
     req: Req,
-    override: Req | None,
     status: int,
     fragment: str,
 ) -> None:
-    run_id = request.getfixturevalue("other_run") if "{run}" in req.path else "unused"
-    response = await send(http, hx, merged(req, override), run_id)
+    run_id = request.getfixturevalue("other_run") if "{run}" in req.path else "run_unused"
+    before = await stored(aredis)
+    response = await send(http, hx, req, run_id)
 
     assert response.status_code == status, response.text
     assert response.headers["content-type"].startswith("application/json"), response.text
@@ -746,23 +720,23 @@ async def test_a_bad_request_is_refused_and_leaves_nothing_behind(
     if status == 401:
         assert response.headers["www-authenticate"] == "Bearer"
 
-    assert await aredis.xlen("hx:runs") == 0
+    assert await aredis.xlen("hx:runs") == 0, "queued despite the refusal"
     backlog = await OrchestratorClient(aredis).backlog()
     assert (backlog.waiting, backlog.running) == (0, 0)
-    left = {k.decode() for p in STORED async for k in aredis.scan_iter(match=p)}
-    assert left - known.keys == set(), "stored despite the refusal"
+    assert await stored(aredis) - before == set(), "stored despite the refusal"
 
 
 async def test_the_checks_see_what_a_good_request_leaves(
-    hx: Stack, known: Known, http: httpx.AsyncClient, aredis: Redis
+    hx: Stack, http: httpx.AsyncClient, aredis: Redis
 ) -> None:
-    """The control: the same request with a good image is answered, and leaves a run, its
-    image and a session, which the table's checks would have seen."""
-    response = await send(http, hx, ask_data(jpeg), "unused")
+    """The control: a good request is answered, and leaves a run, its image, a session and
+    (while it runs) a queue entry: what the table's checks look for."""
+    photo = encode(Image.new("RGB", (64, 48), (1, 2, 3)), "JPEG")  # an image no row sent
+    before = await stored(aredis)
+    response = await send(http, hx, ask_data(lambda: photo), "run_unused")
     assert response.status_code == 200, response.text
     answer = response.json()
-    left = {k.decode() for p in STORED async for k in aredis.scan_iter(match=p)} - known.keys
+    left = await stored(aredis) - before
     assert f"hx:run:{answer['id']}" in left
     assert f"hx:session:{answer['session_id']}" in left
-    assert any(k.startswith("hx:img:") for k in left)
-    known.keys |= left
+    assert f"hx:img:{hashlib.sha256(photo).hexdigest()}" in left

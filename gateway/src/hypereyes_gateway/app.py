@@ -103,7 +103,9 @@ def create_app(settings: GatewaySettings) -> FastAPI:
         lifespan=lifespan,
     )
     app.add_middleware(_RequestMetrics)
-    app.add_middleware(BodySizeLimit, max_bytes=settings.GATEWAY_MAX_BODY_BYTES)
+    app.add_middleware(
+        BodySizeLimit, max_bytes=settings.GATEWAY_MAX_BODY_BYTES, error_body=errors.body_for
+    )
     errors.install(app)
     mount_metrics(app)
 
@@ -207,33 +209,46 @@ async def _ask_body(request: Request) -> tuple[AskRequest, list[ImageSource]]:
         raise _invalid(exc) from None
 
 
+FORM_FIELDS = ("question", "session_id", "options")
+
+
 async def _multipart(request: Request) -> tuple[AskRequest, list[ImageSource]]:
     form = await request.form(max_files=51, max_fields=20)
     try:
+        unknown = sorted(set(form.keys()) - {"image", *FORM_FIELDS})
+        if unknown:
+            raise _form_error(
+                f"unknown form part `{unknown[0]}`: images go in `image` parts, the rest in "
+                "`question`, `session_id` and `options` (JSON)",
+                unknown[0],
+            )
         uploads: list[ImageSource] = []
         for n, part in enumerate(form.getlist("image")):
             if not isinstance(part, UploadFile):
-                raise ApiError(422, "`image` parts must be files", param="image", reason="invalid")
+                raise _form_error("`image` parts must be files", "image")
             uploads.append((f"image[{n}] ({part.filename or 'unnamed'})", await part.read()))
-        fields: dict[str, Any] = {"question": form.get("question")}
-        for name in ("session_id", "options"):
-            if isinstance(form.get(name), str):
-                fields[name] = form.get(name)
-        if isinstance(fields.get("options"), str):
+        fields: dict[str, Any] = {}
+        for name in FORM_FIELDS:
+            value = form.get(name)
+            if isinstance(value, UploadFile):
+                raise _form_error(f"`{name}` must be a text field, not a file", name)
+            if value is not None:
+                fields[name] = value
+        if "question" not in fields:
+            raise _form_error("the form has no `question` field", "question")
+        if "options" in fields:
             fields["options"] = json.loads(fields["options"])
-        if not isinstance(fields["question"], str):
-            raise ApiError(
-                422, "the form has no `question` field", param="question", reason="invalid"
-            )
         return AskRequest.model_validate(fields), uploads
     except ValidationError as exc:
         raise _invalid(exc) from None
     except json.JSONDecodeError:
-        raise ApiError(
-            422, "`options` is not valid JSON", param="options", reason="invalid"
-        ) from None
+        raise _form_error("`options` is not valid JSON", "options") from None
     finally:
         await form.close()
+
+
+def _form_error(message: str, param: str) -> ApiError:
+    return ApiError(422, message, param=param, reason="invalid")
 
 
 def _invalid(exc: ValidationError) -> ApiError:

@@ -125,7 +125,8 @@ def install(app: FastAPI, gateway: Gateway, settings: GatewaySettings, key: Any)
                 options=options,
                 history=history,
                 api="chat",
-                image_param="messages[-1].content.image_url",
+                question_param="messages",
+                image_param="image_url",
                 keep_session=False,
             ),
         )

@@ -55,9 +55,21 @@ def respond(request: Request, error: ApiError) -> JSONResponse:
         return common.error_response(
             error.status, error.message, param=error.param, headers=error.headers
         )
-    kind, code = _OPENAI_TYPES.get(error.status, ("server_error", None))
-    body = {"error": {"message": error.message, "type": kind, "param": error.param, "code": code}}
-    return JSONResponse(body, error.status, headers=error.headers)
+    status = 400 if error.status == 422 else error.status  # OpenAI says 400 for bad input
+    return JSONResponse(
+        body_for(request.url.path, status, error.message, error.param),
+        status,
+        headers=error.headers,
+    )
+
+
+def body_for(path: str, status: int, message: str, param: str | None = None) -> dict[str, object]:
+    """The error body for `path`: OpenAI's on its paths, the common one elsewhere."""
+    if not path.startswith(OPENAI_PATHS):
+        detail = common.ErrorDetail(type=common.error_type(status), message=message, param=param)
+        return common.ErrorResponse(error=detail).model_dump(exclude_none=True)
+    kind, code = _OPENAI_TYPES.get(status, ("server_error", None))
+    return {"error": {"message": message, "type": kind, "param": param, "code": code}}
 
 
 def install(app: FastAPI) -> None:

@@ -39,6 +39,7 @@ class Ask:
     history: Sequence[tuple[str, str]] = ()
     """Earlier exchanges the request itself carries (chat completions' messages)."""
     api: str = "ask"
+    question_param: str = "question"
     image_param: str = "images"
     keep_session: bool = True
     """Chat completions carry their context in the request: no session is kept."""
@@ -71,9 +72,9 @@ class Gateway:
 
     async def submit(self, key_id: str, ask: Ask) -> Submitted:
         _admit(await self._limits.request(key_id), "rate", "requests per minute")
-        question = self._inputs.question(ask.question)
+        question = self._inputs.question(ask.question, param=ask.question_param)
         session = await self._session(key_id, ask.session_id)
-        self._inputs.count(len(session.images) + len(ask.images))
+        self._inputs.count(len(session.images) + len(ask.images), param=ask.image_param)
         new_images = [await self._image(source, n, ask) for n, source in enumerate(ask.images)]
         images = await self._stored(session) + new_images
         history = [*await self._earlier(session), *ask.history]
@@ -134,7 +135,7 @@ class Gateway:
         if session is None:
             raise ApiError(
                 404,
-                f"no session {session_id!r} (unknown, expired, or another key's)",
+                f"no session {session_id[:80]!r} (unknown, expired, or another key's)",
                 param="session_id",
                 reason="invalid",
             )

@@ -33,6 +33,8 @@ class Sessions:
         self._ttl_s = ttl_s
 
     async def get(self, session_id: str, owner: str) -> Session | None:
+        if not SESSION_ID.match(session_id):
+            return None
         raw = await self._redis.get(KEY + session_id)
         if raw is None:
             return None

@@ -40,6 +40,10 @@ class ErrorResponse(BaseModel):
     error: ErrorDetail
 
 
+def error_type(status: int) -> str:
+    return _TYPES.get(status, "error")
+
+
 def error_response(
     status: int,
     message: str,
@@ -48,7 +52,7 @@ def error_response(
     param: str | None = None,
     headers: dict[str, str] | None = None,
 ) -> JSONResponse:
-    detail = ErrorDetail(type=type or _TYPES.get(status, "error"), message=message, param=param)
+    detail = ErrorDetail(type=type or error_type(status), message=message, param=param)
     return JSONResponse(
         ErrorResponse(error=detail).model_dump(exclude_none=True), status, headers=headers
     )
