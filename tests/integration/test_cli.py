@@ -1,5 +1,6 @@
 """`hypereyes up`, the command behind `make up`, as a user runs it."""
 
+import json
 import os
 import shlex
 import signal
@@ -68,6 +69,9 @@ def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_pat
         asked = run([*HYPEREYES, *argv, "--url", gateway], env=env)
         assert asked.returncode == 0, asked.stderr
         assert "[turn 1]" in asked.stdout and "completed · " in asked.stdout
+        as_json = run([*HYPEREYES, *argv, "--url", gateway, "--json"], env=env)
+        assert as_json.returncode == 0, as_json.stderr
+        assert json.loads(as_json.stdout)["tool_rounds"] == 2  # JSON only, for scripts
         snippet = printed.split("<<'PY'\n", 1)[1].split("\nPY", 1)[0]
         replied = run([sys.executable, "-"], input=snippet, env=env)
         assert replied.returncode == 0, replied.stderr

@@ -241,3 +241,8 @@ async def test_health_metrics_and_the_openapi_document(hx: Stack) -> None:
     assert {"/v1/runs/{run_id}", "/v1/runs/{run_id}/events", "/v1/chat/completions"} <= set(
         spec["paths"]
     )
+    chat = spec["paths"]["/v1/chat/completions"]["post"]["requestBody"]["content"]
+    assert chat["application/json"]["schema"] == {"$ref": "#/components/schemas/ChatRequest"}
+    assert {"model", "messages", "stream"} <= set(
+        spec["components"]["schemas"]["ChatRequest"]["properties"]
+    )

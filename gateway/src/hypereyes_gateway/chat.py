@@ -99,6 +99,7 @@ class ChatRequest(BaseModel):
 def install(app: FastAPI, gateway: Gateway, settings: GatewaySettings, key: Any) -> None:
     model = settings.GATEWAY_MODEL
     created = int(time.time())
+    document(app)
 
     @app.get("/v1/models")
     async def models(key_id: key) -> dict[str, Any]:
@@ -106,7 +107,7 @@ def install(app: FastAPI, gateway: Gateway, settings: GatewaySettings, key: Any)
         entry = {"id": model, "object": "model", "created": created, "owned_by": "hypereyes"}
         return {"object": "list", "data": [entry]}
 
-    @app.post("/v1/chat/completions")
+    @app.post("/v1/chat/completions", openapi_extra=_CHAT_BODY)
     async def completions(request: Request, key_id: key) -> Response:
         """An OpenAI-compatible chat completion: the agent's answer to the last user
         message, its search steps as `reasoning_content`."""
@@ -141,6 +142,33 @@ def install(app: FastAPI, gateway: Gateway, settings: GatewaySettings, key: Any)
         except TimeoutError:
             raise ApiError(504, f"the run has not finished (run {submitted.run_id})") from None
         return JSONResponse(completion.response(_finished(info), reasoning))
+
+
+_CHAT_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ChatRequest"}}},
+    }
+}
+
+
+def document(app: FastAPI) -> None:
+    """Put the chat request's schema in the OpenAPI document: the route reads its body
+    itself (to name unsupported parameters), so FastAPI can't see the model."""
+    make = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = make()
+        chat = ChatRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components.update(chat.pop("$defs", {}))
+        components["ChatRequest"] = chat
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _parse(raw: bytes, model: str) -> ChatRequest:
