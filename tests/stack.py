@@ -69,14 +69,21 @@ def stack(
     *,
     sim_env: dict[str, str] | None = None,
     worker_env: dict[str, str] | None = None,
+    adapter_env: dict[str, str] | None = None,
+    common_env: dict[str, str] | None = None,
     **gateway_env: str | int | float,
 ) -> Iterator[Stack]:
+    """`common_env` goes to every service; the others to one each (the gateway's as
+    keyword arguments)."""
+    common = common_env or {}
     with redis_server() as redis_url, image_server() as images_port:
         procs: list[Process] = []
         try:
-            adapter, adapter_url = start_search_adapter({"REDIS_URL": redis_url})
+            adapter, adapter_url = start_search_adapter(
+                {"REDIS_URL": redis_url, **common, **(adapter_env or {})}
+            )
             procs.append(adapter)
-            sim, sim_url = start_policy_sim(sim_env or {})
+            sim, sim_url = start_policy_sim({**common, **(sim_env or {})})
             procs.append(sim)
             worker, _ = start_worker(
                 {
@@ -84,6 +91,7 @@ def stack(
                     "POLICY_URL": f"{sim_url}/v1",
                     "SEARCH_URL": adapter_url,
                     "ORCH_HEARTBEAT_S": "0.2",
+                    **common,
                     **(worker_env or {}),
                 }
             )
@@ -93,6 +101,7 @@ def stack(
                     "REDIS_URL": redis_url,
                     "HYPEREYES_API_KEYS": ",".join(digest(k) for k in KEYS),
                     "GATEWAY_URL_ALLOWLIST": "localhost",
+                    **common,
                     **{k: str(v) for k, v in gateway_env.items()},
                 }
             )
