@@ -6,7 +6,7 @@ UV := $(shell command -v uv 2>/dev/null || echo .tools/bin/uv)
 export UV_PYTHON_DOWNLOADS := never
 PYTEST_ARGS ?=
 
-.PHONY: up test lint bench env
+.PHONY: up test lint bench env prometheus
 
 $(UV):
 	$(PYTHON) -m venv .tools
@@ -18,8 +18,16 @@ env: $(UV)
 up: env
 	.venv/bin/hypereyes up
 
-test: lint
+test: lint prometheus
 	.venv/bin/python -m pytest $(PYTEST_ARGS)
+
+# The observability tests run the real Prometheus server and promtool: Debian's package.
+prometheus:
+	@command -v promtool >/dev/null && command -v prometheus >/dev/null || { \
+	  echo "installing Debian's prometheus package (promtool and the server) for the tests"; \
+	  export DEBIAN_FRONTEND=noninteractive; \
+	  apt-get install -y -qq --no-install-recommends prometheus >/dev/null 2>&1 || \
+	  { apt-get update -qq && apt-get install -y -qq --no-install-recommends prometheus; }; }
 
 lint: env
 	.venv/bin/ruff check .
