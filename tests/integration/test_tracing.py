@@ -117,6 +117,9 @@ def test_one_ask_is_one_trace_from_the_gateway_to_the_upstream(
     def complete() -> bool:
         names = [s.name for s in traced()]
         return names.count("chat hypereyes-policy-sim") == 3 and {
+            "POST /v1/ask",
+            "invoke_agent hypereyes",
+            "execute_tool image_search",
             "execute_tool text_search",
             "serpapi google_lens",
             "serpapi google",
