@@ -79,6 +79,8 @@ class TurnRecord(BaseModel):
     tools: list[ToolRecord] = Field(default_factory=list)
     prompt_tokens: int
     completion_tokens: int
+    cached_prompt_tokens: int | None = None
+    """Of the prompt, tokens from the policy's prefix cache, when it says (vLLM does)."""
     finish_reason: str
     policy_ms: float
     tools_ms: float = 0.0

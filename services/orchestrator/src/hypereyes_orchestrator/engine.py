@@ -185,8 +185,7 @@ class Engine:
                 state.repaired = True
                 record.observation = obs.repair(run.profile, turn.problems)
             else:
-                last_turn = index >= options.max_turns - 1
-                if state.tool_rounds >= options.max_tool_calls or last_turn or state.out_of_context:
+                if not _calls_allowed(state, index):
                     run.error = "the policy called a tool with no tool calls left"
                     _keep(run, record)
                     return
@@ -202,7 +201,9 @@ class Engine:
         state = run.state
         asked = time.monotonic()
         try:
-            completion = await self._policy.complete(run.messages, state.options)
+            completion = await self._policy.complete(
+                run.messages, state.options, last=not _calls_allowed(state, index)
+            )
         finally:
             policy_s = time.monotonic() - asked
             state.policy_s += policy_s
@@ -218,6 +219,7 @@ class Engine:
             problems=list(turn.problems),
             prompt_tokens=completion.prompt_tokens,
             completion_tokens=completion.completion_tokens,
+            cached_prompt_tokens=completion.cached_tokens,
             finish_reason=completion.finish_reason,
             policy_ms=round(policy_s * 1000, 3),
         )
@@ -292,6 +294,13 @@ class Engine:
             run_s=run.elapsed(),
             messages=run.messages,
         )
+
+
+def _calls_allowed(state: RunState, index: int) -> bool:
+    """Whether turn `index` may still call a tool (else it must answer)."""
+    options = state.options
+    last_turn = index >= options.max_turns - 1
+    return state.tool_rounds < options.max_tool_calls and not last_turn and not state.out_of_context
 
 
 def _keep(run: _Run, record: TurnRecord) -> None:

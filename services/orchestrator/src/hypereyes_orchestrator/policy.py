@@ -15,6 +15,7 @@ from opentelemetry import trace
 from tenacity import AsyncRetrying, retry_if_exception, stop_after_attempt, wait_random_exponential
 
 from hypereyes.protocol.actions import clean_text
+from hypereyes.protocol.constraints import ACTIONS, ANSWER_ONLY
 from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.settings import OrchestratorSettings
 
@@ -40,6 +41,8 @@ class Completion:
     prompt_tokens: int
     completion_tokens: int
     finish_reason: str
+    cached_tokens: int | None = None
+    """Prompt tokens served from vLLM's prefix cache (`--enable-prompt-tokens-details`)."""
 
 
 class PolicyClient:
@@ -53,8 +56,11 @@ class PolicyClient:
     def model(self) -> str:
         return self._settings.POLICY_MODEL
 
-    async def complete(self, messages: list[dict[str, Any]], options: RunOptions) -> Completion:
-        body = {
+    async def complete(
+        self, messages: list[dict[str, Any]], options: RunOptions, *, last: bool = False
+    ) -> Completion:
+        """One turn. `last`: no tool call is allowed any more (the answer is due)."""
+        body: dict[str, Any] = {
             "model": self.model,
             "messages": messages,
             "temperature": options.temperature,
@@ -64,6 +70,8 @@ class PolicyClient:
             "include_stop_str_in_output": True,
             **({"seed": options.seed} if options.seed is not None else {}),
         }
+        if self._settings.POLICY_CONSTRAINED_DECODING == "actions":
+            body["structured_outputs"] = {"regex": ANSWER_ONLY if last else ACTIONS}
         retrying = AsyncRetrying(
             stop=stop_after_attempt(self._settings.POLICY_MAX_RETRIES + 1),
             wait=wait_random_exponential(multiplier=self._settings.POLICY_BACKOFF_S, max=10),
@@ -108,11 +116,14 @@ class PolicyClient:
         try:
             choice = data["choices"][0]
             usage = data["usage"]
+            details = usage.get("prompt_tokens_details") or {}
+            cached = details.get("cached_tokens")
             return Completion(
                 text=clean_text(str(choice["message"]["content"] or "")),
                 prompt_tokens=int(usage["prompt_tokens"]),
                 completion_tokens=int(usage["completion_tokens"]),
                 finish_reason=str(choice.get("finish_reason")),
+                cached_tokens=int(cached) if cached is not None else None,
             )
         except (KeyError, IndexError, TypeError, ValueError):
             raise PolicyError("the policy's answer is not a chat completion") from None

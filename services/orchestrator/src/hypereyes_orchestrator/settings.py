@@ -1,6 +1,6 @@
 """Configuration of the orchestrator (environment variables)."""
 
-from typing import Annotated, Self
+from typing import Annotated, Literal, Self
 
 from pydantic import Field, model_validator
 
@@ -25,6 +25,11 @@ class OrchestratorSettings(ServiceSettings):
         0.5, description="First policy retry's backoff; doubles, with full jitter."
     )
     SEARCH_URL: str = Field("http://127.0.0.1:8090", description="The search adapter's URL.")
+    POLICY_CONSTRAINED_DECODING: Literal["off", "actions"] = Field(
+        "off",
+        description="`actions`: vLLM's structured outputs hold each turn to the action "
+        "grammar (the last turn to an answer).",
+    )
     ORCH_CONCURRENCY: Annotated[int, Field(ge=1, le=1024)] = Field(
         32, description="Runs one worker executes at once."
     )
