@@ -6,7 +6,7 @@ UV := $(shell command -v uv 2>/dev/null || echo .tools/bin/uv)
 export UV_PYTHON_DOWNLOADS := never
 PYTEST_ARGS ?=
 
-.PHONY: up test lint bench env prometheus
+.PHONY: up test test-vllm lint bench env prometheus
 
 $(UV):
 	$(PYTHON) -m venv .tools
@@ -20,6 +20,11 @@ up: env
 
 test: lint prometheus
 	.venv/bin/python -m pytest $(PYTEST_ARGS)
+
+# The real-vLLM tier: vLLM (CPU build) in its own environment outside the repo, a tiny
+# Qwen3-VL checkpoint built locally; see tests/vllm/NOTES.md.
+test-vllm: env
+	.venv/bin/python -m pytest tests/vllm -m vllm -o addopts= -p no:cacheprovider $(PYTEST_ARGS)
 
 # The observability tests run the real Prometheus server and promtool: Debian's package.
 prometheus:
