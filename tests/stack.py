@@ -71,10 +71,11 @@ def stack(
     worker_env: dict[str, str] | None = None,
     adapter_env: dict[str, str] | None = None,
     common_env: dict[str, str] | None = None,
+    policy_url: str | None = None,
     **gateway_env: str | int | float,
 ) -> Iterator[Stack]:
     """`common_env` goes to every service; the others to one each (the gateway's as
-    keyword arguments)."""
+    keyword arguments). With `policy_url` (a real vLLM), no policy-sim is started."""
     common = common_env or {}
     with redis_server() as redis_url, image_server() as images_port:
         procs: list[Process] = []
@@ -83,12 +84,14 @@ def stack(
                 {"REDIS_URL": redis_url, **common, **(adapter_env or {})}
             )
             procs.append(adapter)
-            sim, sim_url = start_policy_sim({**common, **(sim_env or {})})
-            procs.append(sim)
+            if policy_url is None:
+                sim, sim_url = start_policy_sim({**common, **(sim_env or {})})
+                procs.append(sim)
+                policy_url = f"{sim_url}/v1"
             worker, _ = start_worker(
                 {
                     "REDIS_URL": redis_url,
-                    "POLICY_URL": f"{sim_url}/v1",
+                    "POLICY_URL": policy_url,
                     "SEARCH_URL": adapter_url,
                     "ORCH_HEARTBEAT_S": "0.2",
                     **common,

@@ -7,7 +7,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hypereyes.protocol.actions import parse_turn
-from hypereyes.protocol.constraints import ACTIONS, ANSWER_ONLY
+from hypereyes.protocol.constraints import actions, answer_only
+
+ACTIONS, ANSWER_ONLY = actions(200), answer_only(200)
 
 
 @settings(max_examples=300, deadline=None)

@@ -5,6 +5,7 @@ randomly initialised Qwen3-VL (tests/vllm/), the search adapter on the demo corp
 decoding (the action grammar) lets random weights drive real runs.
 """
 
+import base64
 import os
 import subprocess
 import time
@@ -24,6 +25,7 @@ from hypereyes_orchestrator.policy import PolicyClient
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_search.client import SearchClient
 from tests.procs import start_search_adapter
+from tests.stack import stack
 
 pytestmark = pytest.mark.vllm
 VLLM = Path(__file__).parent
@@ -182,3 +184,22 @@ async def test_the_budget_end_asks_for_the_answer_and_gets_it(engine: Any) -> No
         observation = result.trajectory[0].observation or ""
         assert PROFILES["hypereyes"].hint_none_left in observation
         assert result.trajectory[1].kind == "answer"
+
+
+def test_a_run_through_the_gateway_completes_against_real_vllm(vllm_url: str) -> None:
+    worker = {
+        "POLICY_MODEL": MODEL,
+        "POLICY_CONSTRAINED_DECODING": "actions",
+        "POLICY_CONSTRAINED_MAX_CHARS": "60",
+    }
+    with stack(policy_url=f"{vllm_url}/v1", worker_env=worker) as hx:
+        jpeg = base64.b64encode(image()).decode()
+        body = {
+            "question": MOSAICS[0].question,
+            "images": [{"data": jpeg}],
+            "options": {"max_turns": 3, "max_tool_calls": 2, "include_trajectory": True},
+        }
+        answer = httpx.post(f"{hx.gateway}/v1/ask", json=body, headers=hx.headers(), timeout=180)
+    run = answer.json()
+    assert answer.status_code == 200 and run["status"] == "completed", run
+    assert run["usage"]["prompt_tokens"] == sum(t["prompt_tokens"] for t in run["trajectory"])
