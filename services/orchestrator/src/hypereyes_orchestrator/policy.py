@@ -15,7 +15,7 @@ from opentelemetry import trace
 from tenacity import AsyncRetrying, retry_if_exception, stop_after_attempt, wait_random_exponential
 
 from hypereyes.protocol.actions import clean_text
-from hypereyes.protocol.constraints import ACTIONS, ANSWER_ONLY
+from hypereyes.protocol.constraints import actions, answer_only
 from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.settings import OrchestratorSettings
 
@@ -71,7 +71,10 @@ class PolicyClient:
             **({"seed": options.seed} if options.seed is not None else {}),
         }
         if self._settings.POLICY_CONSTRAINED_DECODING == "actions":
-            body["structured_outputs"] = {"regex": ANSWER_ONLY if last else ACTIONS}
+            grammar = answer_only if last else actions
+            body["structured_outputs"] = {
+                "regex": grammar(self._settings.POLICY_CONSTRAINED_MAX_CHARS)
+            }
         retrying = AsyncRetrying(
             stop=stop_after_attempt(self._settings.POLICY_MAX_RETRIES + 1),
             wait=wait_random_exponential(multiplier=self._settings.POLICY_BACKOFF_S, max=10),

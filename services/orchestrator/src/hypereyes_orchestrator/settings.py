@@ -30,6 +30,9 @@ class OrchestratorSettings(ServiceSettings):
         description="`actions`: vLLM's structured outputs hold each turn to the action "
         "grammar (the last turn to an answer).",
     )
+    POLICY_CONSTRAINED_MAX_CHARS: Annotated[int, Field(ge=16, le=100_000)] = Field(
+        2000, description="With constrained decoding: the longest reasoning or answer."
+    )
     ORCH_CONCURRENCY: Annotated[int, Field(ge=1, le=1024)] = Field(
         32, description="Runs one worker executes at once."
     )
