@@ -24,55 +24,32 @@ def start_fake_serpapi(port: int | None = None, latency_ms: float = 0) -> tuple[
     return proc, url
 
 
+def start_service(
+    name: str, module: str, ready: str, env: dict[str, str], port: int | None = None
+) -> tuple[Process, str]:
+    """`python -m module --port P` as a child process, once `ready` answers 200."""
+    port = port or free_port()
+    proc = Process(name, [sys.executable, "-m", module, "--port", str(port)], env=env, cwd=ROOT)
+    url = f"http://127.0.0.1:{port}"
+    proc.wait_healthy(f"{url}{ready}")
+    return proc, url
+
+
 def start_search_adapter(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
     port = port or free_port()
-    proc = Process(
-        "search-adapter",
-        [sys.executable, "-m", "hypereyes_search", "--port", str(port)],
-        env={"PUBLIC_BASE_URL": f"http://127.0.0.1:{port}", **env},
-        cwd=ROOT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    proc.wait_healthy(f"{url}/readyz")
-    return proc, url
+    env = {"PUBLIC_BASE_URL": f"http://127.0.0.1:{port}", **env}
+    return start_service("search-adapter", "hypereyes_search", "/readyz", env, port)
 
 
 def start_policy_sim(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
-    port = port or free_port()
-    proc = Process(
-        "policy-sim",
-        [sys.executable, "-m", "hypereyes_policy_sim", "--port", str(port)],
-        env=env,
-        cwd=ROOT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    proc.wait_healthy(f"{url}/health")
-    return proc, url
+    return start_service("policy-sim", "hypereyes_policy_sim", "/health", env, port)
 
 
 def start_worker(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
     """An orchestrator worker; `env` needs REDIS_URL, POLICY_URL and SEARCH_URL."""
-    port = port or free_port()
-    proc = Process(
-        "orchestrator",
-        [sys.executable, "-m", "hypereyes_orchestrator", "--port", str(port)],
-        env=env,
-        cwd=ROOT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    proc.wait_healthy(f"{url}/readyz")
-    return proc, url
+    return start_service("orchestrator", "hypereyes_orchestrator", "/readyz", env, port)
 
 
 def start_gateway(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
     """The gateway; `env` needs REDIS_URL and HYPEREYES_API_KEYS."""
-    port = port or free_port()
-    proc = Process(
-        "gateway",
-        [sys.executable, "-m", "hypereyes_gateway", "--port", str(port)],
-        env=env,
-        cwd=ROOT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    proc.wait_healthy(f"{url}/healthz")
-    return proc, url
+    return start_service("gateway", "hypereyes_gateway", "/healthz", env, port)

@@ -15,17 +15,14 @@ from typing import Any
 
 from redis.asyncio import Redis
 
+from hypereyes.redis_client import LUA_NOW_MS
+
 RPM_KEY = "hx:limit:rpm:"
 RUNS_KEY = "hx:limit:runs:"
 
-_NOW = """
-local t = redis.call('TIME')
-local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000)
-"""
-
 # KEYS: rpm key. ARGV: interval ms, burst. → {1, 0} allowed | {0, retry-after ms}
 _RATE = (
-    _NOW
+    LUA_NOW_MS
     + """
 local interval, burst = tonumber(ARGV[1]), tonumber(ARGV[2])
 local tat = math.max(tonumber(redis.call('GET', KEYS[1]) or 0), now)
@@ -39,7 +36,7 @@ return {1, 0}
 
 # KEYS: runs key. ARGV: max, run id, its deadline ms from now. → {1, 0} | {0, retry ms}
 _RUNS = (
-    _NOW
+    LUA_NOW_MS
     + """
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now)
 if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then

@@ -21,3 +21,11 @@ def create_redis(settings: ServiceSettings) -> "Redis":
         health_check_interval=30,
     )
     return Redis(connection_pool=pool)
+
+
+LUA_NOW_MS = """
+local t = redis.call('TIME')
+local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000)
+"""
+"""Prepended to a Lua script: `now`, the Redis server's clock in milliseconds, so that
+every replica's scripts agree on time."""

@@ -23,6 +23,8 @@ from redis.asyncio import Redis
 from redis.commands.core import AsyncScript
 from redis.exceptions import ResponseError
 
+from hypereyes.redis_client import LUA_NOW_MS
+
 STREAM = "hx:runs"
 GROUP = "workers"
 WORKERS = "hx:workers"
@@ -38,14 +40,9 @@ def events_key(run_id: str) -> str:
     return f"hx:run:{run_id}:events"
 
 
-_NOW = """
-local t = redis.call('TIME')
-local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000)
-"""
-
 # KEYS: run, stream, events. ARGV[a…]: group, status, result, event data, ttl, events cap
 _FINISH = (
-    _NOW
+    LUA_NOW_MS
     + """
 local function finish(a)
   local entry = redis.call('HGET', KEYS[1], 'entry')
@@ -74,7 +71,7 @@ return {1, entry}
 # KEYS: run. ARGV: worker, ttl. → {'missing'} | {'done'} | {'run', attempts, now, request,
 # state, created_ms, cancel}
 START = (
-    _NOW
+    LUA_NOW_MS
     + """
 local status = redis.call('HGET', KEYS[1], 'status')
 if not status then return {'missing'} end
