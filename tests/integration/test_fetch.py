@@ -140,8 +140,10 @@ def cert(tmp_path_factory: pytest.TempPathFactory) -> Path:
             check=True,
             capture_output=True,
         )
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip("openssl is needed to make a test certificate")
+    except (OSError, subprocess.CalledProcessError) as exc:
+        pytest.fail(
+            f"openssl is needed to make a test certificate (apt-get install openssl): {exc}"
+        )
     return folder / "cert.pem"
 
 
