@@ -274,6 +274,8 @@ async def _wait(state: _State, key_id: str, run_id: str, timeout_s: float) -> An
 async def _stream(
     state: _State, key_id: str, run_id: str, after: str, trajectory: bool, *, release: bool
 ) -> AsyncIterator[bytes]:
+    """The run's events as SSE frames; `release`: free the key's run slot at the end (a
+    client that leaves early keeps it until the run ends and the next admission sees so)."""
     metrics.STREAMS.inc()
     try:
         async for event in sse.with_keepalive(state.gateway.events(key_id, run_id, after)):
@@ -282,13 +284,13 @@ async def _stream(
                 continue
             data: Any = event.data
             if event.type == "run.finished":
+                if release:
+                    await state.gateway.release(key_id, run_id)
                 info = await state.gateway.info(key_id, run_id)
                 data = AskResponse.of(info, trajectory=trajectory).model_dump(exclude_none=True)
             yield sse.frame(event.type, data, id=event.id)
     finally:
         metrics.STREAMS.dec()
-        if release:
-            await state.gateway.release(key_id, run_id)
 
 
 def _json(body: AskResponse, headers: dict[str, str] | None = None) -> Response:
