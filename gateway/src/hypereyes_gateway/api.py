@@ -1,14 +1,13 @@
 """The gateway's public API models: `/v1/ask` and `/v1/runs`."""
 
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hypereyes_orchestrator.api import RunInfo, RunResult, TurnRecord
+from hypereyes_orchestrator.api import RunStatus as FinalStatus
 
-RunStatus = Literal[
-    "queued", "running", "completed", "budget_exhausted", "failed", "cancelled", "timeout"
-]
+RunStatus = Literal["queued", "running"] | FinalStatus
 
 
 class ImageInput(BaseModel):
@@ -103,12 +102,3 @@ class AskResponse(BaseModel):
             overhead=latency.overhead_ms,
         )
         self.trajectory = result.trajectory if trajectory else None
-
-
-class RunEventOut(BaseModel):
-    """One SSE event's `data` on the wire is its `data` here; `id` and `event` are its
-    SSE `id:` and `event:` fields."""
-
-    id: str
-    event: str
-    data: dict[str, Any]

@@ -127,7 +127,7 @@ def create_app(settings: GatewaySettings) -> FastAPI:
         """Ask a question about images; the answer, or (`options.stream` or `Accept:
         text/event-stream`) the run's events as Server-Sent Events."""
         body, uploads = await _ask_body(request)
-        submitted = await state.gateway.submit(
+        run_id = await state.gateway.submit(
             key_id,
             Ask(
                 question=body.question,
@@ -136,7 +136,7 @@ def create_app(settings: GatewaySettings) -> FastAPI:
                 session_id=body.session_id,
             ),
         )
-        run_id, trajectory = submitted.run_id, body.options.include_trajectory
+        trajectory = body.options.include_trajectory
         headers = {"Location": f"/v1/runs/{run_id}", "X-Run-Id": run_id}
         if body.options.stream or "text/event-stream" in request.headers.get("accept", ""):
             return EventSourceResponse(

@@ -118,7 +118,7 @@ def install(app: FastAPI, gateway: Gateway, settings: GatewaySettings, key: Any)
             top_p=body.top_p if body.top_p is not None else 1.0,
             seed=body.seed,
         )
-        submitted = await gateway.submit(
+        run_id = await gateway.submit(
             key_id,
             Ask(
                 question=question,
@@ -132,15 +132,15 @@ def install(app: FastAPI, gateway: Gateway, settings: GatewaySettings, key: Any)
             ),
         )
         cap = body.max_completion_tokens or body.max_tokens
-        completion = _Completion(submitted.run_id, model, cap)
+        completion = _Completion(run_id, model, cap)
         if body.stream:
             usage = bool(body.stream_options and body.stream_options.include_usage)
             return EventSourceResponse(_stream(gateway, key_id, completion, usage))
         try:
             async with asyncio.timeout(options.timeout_s + 120):
-                info, reasoning = await _collect(gateway, key_id, submitted.run_id)
+                info, reasoning = await _collect(gateway, key_id, run_id)
         except TimeoutError:
-            raise ApiError(504, f"the run has not finished (run {submitted.run_id})") from None
+            raise ApiError(504, f"the run has not finished (run {run_id})") from None
         return JSONResponse(completion.response(_finished(info), reasoning))
 
 

@@ -45,12 +45,6 @@ class Ask:
     """Chat completions carry their context in the request: no session is kept."""
 
 
-@dataclass
-class Submitted:
-    run_id: str
-    session: Session
-
-
 class Gateway:
     def __init__(
         self,
@@ -70,7 +64,8 @@ class Gateway:
             max_runs=settings.GATEWAY_MAX_CONCURRENT_RUNS,
         )
 
-    async def submit(self, key_id: str, ask: Ask) -> Submitted:
+    async def submit(self, key_id: str, ask: Ask) -> str:
+        """Check, admit and queue `ask`; the run's id."""
         _admit(await self._limits.request(key_id), "rate", "requests per minute")
         question = self._inputs.question(ask.question, param=ask.question_param)
         session = await self._session(key_id, ask.session_id)
@@ -98,7 +93,7 @@ class Gateway:
             session.images += [content_hash(data) for data in new_images]
             session.runs.append((question, run_id))
             await self._sessions.save(session)
-        return Submitted(run_id, session)
+        return run_id
 
     async def info(self, key_id: str, run_id: str) -> RunInfo:
         try:
