@@ -1,5 +1,5 @@
-"""What the orchestrator's API speaks: a run's request and options, its events, its state
-and its result with the full trajectory."""
+"""What the orchestrator's API speaks: a run's request and options, its state and its
+result with the full trajectory. The run's events are in `events`."""
 
 from typing import Annotated, Any, Literal, get_args
 
@@ -10,16 +10,6 @@ from hypereyes.protocol.prompts import SystemPrompt
 
 RunStatus = Literal["completed", "budget_exhausted", "failed", "cancelled", "timeout"]
 FINAL_STATUSES: frozenset[str] = frozenset(get_args(RunStatus))
-EventType = Literal[
-    "run.started",
-    "turn.started",
-    "model.output",
-    "tool.started",
-    "tool.finished",
-    "answer",
-    "error",
-    "run.finished",
-]
 
 
 class RunOptions(BaseModel):
@@ -99,7 +89,9 @@ class Latency(BaseModel):
     overhead_ms: float
 
 
-class RunResult(BaseModel):
+class RunSummary(BaseModel):
+    """How a run ended and what it cost: its result without the trajectory."""
+
     status: RunStatus
     answer: str | None = None
     error: str | None = None
@@ -111,6 +103,9 @@ class RunResult(BaseModel):
     images: int
     """Images attached to the conversation (input and crops)."""
     latency_ms: Latency
+
+
+class RunResult(RunSummary):
     trajectory: list[TurnRecord]
     messages: list[dict[str, Any]] = Field(exclude=True, default_factory=list)
     """The conversation as sent to the policy (images as data URLs); not serialised."""
@@ -141,13 +136,6 @@ class RunRequest(BaseModel):
     options: RunOptions = Field(default_factory=RunOptions)
     metadata: dict[str, str] = Field(default_factory=dict)
     """The submitter's own tags (a key id, a session id), returned with the run's state."""
-
-
-class RunEvent(BaseModel):
-    id: str
-    """The event's stream id: read on from it to continue where a reader left off."""
-    type: EventType
-    data: dict[str, Any]
 
 
 class RunInfo(BaseModel):

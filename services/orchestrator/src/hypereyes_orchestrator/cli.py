@@ -22,6 +22,7 @@ from hypereyes.telemetry import setup_logging
 from hypereyes_orchestrator.api import RunOptions, RunResult
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.engine import Engine
+from hypereyes_orchestrator.events import Event
 from hypereyes_orchestrator.export import ExportError, export_run, sft_record
 from hypereyes_orchestrator.policy import PolicyClient
 from hypereyes_orchestrator.settings import OrchestratorSettings
@@ -54,8 +55,8 @@ async def _submit(
         await redis.aclose()
 
 
-def _summary(data: dict[str, Any]) -> str:
-    text = json.dumps(data, ensure_ascii=False)
+def _summary(event: Event) -> str:
+    text = event.model_dump_json(exclude={"type"})
     return text if len(text) <= 160 else text[:157] + "…"
 
 

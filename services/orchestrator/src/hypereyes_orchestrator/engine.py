@@ -15,24 +15,17 @@ import contextlib
 import logging
 import time
 from collections.abc import Coroutine, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 from opentelemetry import trace
 
 from hypereyes.images import ImageError, content_hash
 from hypereyes.protocol import observations as obs
-from hypereyes.protocol.actions import ToolCall, parse_turn
-from hypereyes_orchestrator import metrics
-from hypereyes_orchestrator.api import (
-    EventType,
-    Latency,
-    RunOptions,
-    RunResult,
-    RunStatus,
-    TurnRecord,
-)
+from hypereyes.protocol.actions import ToolCall, Turn, parse_turn
+from hypereyes_orchestrator import events, metrics
+from hypereyes_orchestrator.api import Latency, RunOptions, RunResult, RunStatus, TurnRecord
 from hypereyes_orchestrator.conversation import Parts, after_turn, conversation, restore
-from hypereyes_orchestrator.policy import PolicyClient, PolicyError, PolicyUnavailable
+from hypereyes_orchestrator.policy import Completion, PolicyError, PolicyUnavailable
 from hypereyes_orchestrator.state import RunState
 from hypereyes_orchestrator.tools import Round, run_round
 from hypereyes_search.client import SearchClient
@@ -48,10 +41,19 @@ class RunAbandoned(Exception):
     stops at once, with no result."""
 
 
+class Policy(Protocol):
+    """What the engine needs of a policy: one turn of the conversation (`PolicyClient`
+    speaks to vLLM or policy-sim; tests may bring their own)."""
+
+    async def complete(
+        self, messages: list[dict[str, Any]], options: RunOptions, *, last: bool = False
+    ) -> Completion: ...
+
+
 class RunHooks:
     """What a hosted run does at each step. The defaults do nothing: an in-process run."""
 
-    async def event(self, kind: EventType, data: dict[str, Any]) -> None:
+    async def event(self, event: events.Event) -> None:
         return None
 
     async def checkpoint(self, state: RunState) -> None:
@@ -78,7 +80,7 @@ class _Run:
 
 
 class Engine:
-    def __init__(self, policy: PolicyClient, search: SearchClient) -> None:
+    def __init__(self, policy: Policy, search: SearchClient) -> None:
         self._policy = policy
         self._search = search
 
@@ -136,8 +138,9 @@ class Engine:
                 metrics.ACTIVE.dec()
             span.set_attribute("hypereyes.status", run.status)
             span.set_attribute("hypereyes.tool_rounds", state.tool_rounds)
-        if run.status in ("failed", "timeout"):
-            await run.hooks.event("error", {"status": run.status, "message": run.error})
+        match run.status:
+            case "failed" | "timeout" as status:
+                await run.hooks.event(events.RunError(status=status, message=run.error or status))
         return self._result(run)
 
     async def _restore(self, run: _Run, images: Sequence[bytes]) -> None:
@@ -169,12 +172,12 @@ class Engine:
     async def _loop(self, run: _Run) -> None:
         state, options = run.state, run.state.options
         for index in range(len(state.trajectory), options.max_turns):
-            await run.hooks.event("turn.started", {"turn": index})
+            await run.hooks.event(events.TurnStarted(turn=index))
             record, turn = await self._turn(run, index)
             if turn.kind == "answer":
                 run.status, run.answer = "completed", turn.answer
                 _keep(run, record)
-                await run.hooks.event("answer", {"turn": index, "answer": turn.answer})
+                await run.hooks.event(events.Answer(turn=index, answer=turn.answer or ""))
                 return
             if turn.kind == "malformed":
                 if state.repaired:
@@ -196,7 +199,7 @@ class Engine:
             await run.hooks.checkpoint(state)
         run.error = f"no answer within {options.max_turns} turns"
 
-    async def _turn(self, run: _Run, index: int) -> tuple[TurnRecord, Any]:
+    async def _turn(self, run: _Run, index: int) -> tuple[TurnRecord, Turn]:
         """One policy call, parsed; its time counts as policy time even if interrupted."""
         state = run.state
         asked = time.monotonic()
@@ -223,18 +226,7 @@ class Engine:
             finish_reason=completion.finish_reason,
             policy_ms=round(policy_s * 1000, 3),
         )
-        await run.hooks.event(
-            "model.output",
-            {
-                "turn": index,
-                "text": completion.text,
-                "kind": turn.kind,
-                "problems": list(turn.problems),
-                "finish_reason": completion.finish_reason,
-                "prompt_tokens": completion.prompt_tokens,
-                "completion_tokens": completion.completion_tokens,
-            },
-        )
+        await run.hooks.event(_model_output(index, completion, turn))
         return record, turn
 
     async def _tool_round(
@@ -242,20 +234,22 @@ class Engine:
     ) -> None:
         state, options = run.state, run.state.options
         state.tool_rounds += 1
-        for number, call in enumerate(calls):
-            await run.hooks.event(
-                "tool.started",
-                {"turn": index, "call": number, "name": call.name, "arguments": call.arguments},
-            )
+
+        async def started(planned: list[events.ToolStarted]) -> None:
+            for event in planned:
+                await run.hooks.event(event)
+
         began = time.monotonic()
         try:
             done: Round = await run_round(
                 calls,
                 state.registry,
                 self._search,
+                turn=index,
                 profile=run.profile,
                 top_k=options.top_k,
                 max_images=options.max_images,
+                started=started,
             )
         finally:  # an interrupted round's time is tool time too
             tools_s = time.monotonic() - began
@@ -277,11 +271,16 @@ class Engine:
                 run.profile, done.content, question=state.question, calls_left=calls_left
             )
         record.observation, record.attached = text, list(done.attachments)
-        for number, tool in enumerate(done.tools):
+        for number, (tool, outcomes) in enumerate(zip(done.tools, done.outcomes, strict=True)):
             await run.hooks.event(
-                "tool.finished",
-                {"turn": index, "call": number, "name": tool.name, "ms": record.tools_ms}
-                | tool.model_dump(include={"searches", "content"}),
+                events.ToolFinished(
+                    turn=index,
+                    call=number,
+                    name=tool.name,
+                    searches=outcomes,
+                    content=tool.content,
+                    ms=record.tools_ms,
+                )
             )
 
     @staticmethod
@@ -294,6 +293,22 @@ class Engine:
             run_s=run.elapsed(),
             messages=run.messages,
         )
+
+
+def _model_output(index: int, completion: Completion, turn: Turn) -> events.ModelOutput:
+    return events.ModelOutput(
+        turn=index,
+        text=completion.text,
+        kind=turn.kind,
+        reason=turn.reason,
+        tool_calls=[events.ToolCall(name=c.name, arguments=c.arguments) for c in turn.tool_calls],
+        answer=turn.answer,
+        problems=list(turn.problems),
+        finish_reason=completion.finish_reason,
+        prompt_tokens=completion.prompt_tokens,
+        completion_tokens=completion.completion_tokens,
+        cached_prompt_tokens=completion.cached_tokens,
+    )
 
 
 def _calls_allowed(state: RunState, index: int) -> bool:

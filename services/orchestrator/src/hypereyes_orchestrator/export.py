@@ -15,8 +15,7 @@ from redis.asyncio import Redis
 from hypereyes.imagestore import ImageStore
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.conversation import conversation, restore
-from hypereyes_orchestrator.state import RunState
-from hypereyes_orchestrator.store import run_key
+from hypereyes_orchestrator.store import RunStore
 
 
 class ExportError(Exception):
@@ -35,12 +34,11 @@ def sft_record(run_id: str, messages: list[dict[str, Any]], result: RunResult) -
 
 async def export_run(redis: "Redis", run_id: str) -> dict[str, Any]:
     """The SFT record of a finished run, rebuilt from its final state and stored images."""
-    state_json, result_json = await redis.hmget(run_key(run_id), ["state", "result"])
-    if result_json is None:
+    state, result = await RunStore(redis).final(run_id)
+    if result is None:
         raise ExportError(f"{run_id}: no such finished run (unknown, running or expired)")
-    if state_json is None:
+    if state is None:
         raise ExportError(f"{run_id}: the run ended before its first turn")
-    state = RunState.model_validate_json(state_json)
     store = ImageStore(redis, ttl_s=1)
     images = []
     for sha in state.images:
@@ -50,7 +48,7 @@ async def export_run(redis: "Redis", run_id: str) -> dict[str, Any]:
         images.append(data)
     parts = await asyncio.to_thread(restore, state, images)
     messages = conversation(state, parts)
-    return sft_record(run_id, messages, RunResult.model_validate_json(result_json))
+    return sft_record(run_id, messages, result)
 
 
 def _openai(message: dict[str, Any]) -> dict[str, Any]:

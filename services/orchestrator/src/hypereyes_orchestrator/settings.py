@@ -5,9 +5,18 @@ from typing import Annotated, Literal, Self
 from pydantic import Field, model_validator
 
 from hypereyes.settings import ServiceSettings
+from hypereyes_orchestrator.store import RUN_TTL_S
 
 
-class OrchestratorSettings(ServiceSettings):
+class RunStoreSettings(ServiceSettings):
+    """What every user of the run store shares: the workers and the submitters (gateway)."""
+
+    ORCH_RUN_TTL_S: Annotated[int, Field(ge=60)] = Field(
+        RUN_TTL_S, description="How long a run, its events and its images are kept."
+    )
+
+
+class OrchestratorSettings(RunStoreSettings):
     PORT: Annotated[int, Field(ge=1, le=65535)] = 8091
     POLICY_URL: str = Field(
         "http://127.0.0.1:8000/v1", description="OpenAI-compatible base URL of the policy."
@@ -47,9 +56,6 @@ class OrchestratorSettings(ServiceSettings):
     )
     ORCH_MAX_ATTEMPTS: Annotated[int, Field(ge=1, le=100)] = Field(
         3, description="Deliveries of a run before it fails as one no worker can finish."
-    )
-    ORCH_RUN_TTL_S: Annotated[int, Field(ge=60)] = Field(
-        86_400, description="How long a run, its events and its images are kept."
     )
     ORCH_DRAIN_TIMEOUT_S: Annotated[float, Field(ge=0)] = Field(
         30.0,

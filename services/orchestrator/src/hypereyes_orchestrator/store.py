@@ -12,24 +12,36 @@
 
 Every write that depends on who owns a run checks `owner` inside the script, so a worker
 that lost a run (it stalled and was reclaimed) can't overwrite the new owner's work.
+
+`RunStore` is the only code that touches these keys: it owns the scripts, packs their
+arguments and decodes their replies into types. The client (submitters) and the worker
+speak to it.
 """
 
 import json
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
+from pydantic import BaseModel, ValidationError
 from redis.asyncio import Redis
-from redis.commands.core import AsyncScript
 from redis.exceptions import ResponseError
 
 from hypereyes.redis_client import LUA_NOW_MS
+from hypereyes_orchestrator.api import FINAL_STATUSES, RunInfo, RunRequest, RunResult
+from hypereyes_orchestrator.events import EVENT, Event, RunEvent, RunFinished
+from hypereyes_orchestrator.state import RunState
 
 STREAM = "hx:runs"
 GROUP = "workers"
 WORKERS = "hx:workers"
 EVENTS_MAXLEN = 10_000
+RUN_TTL_S = 86_400
+"""How long a run, its events and its images are kept by default (`ORCH_RUN_TTL_S`)."""
 RUN_ID = re.compile(r"^[A-Za-z0-9_.:-]{1,100}$")
+EVENT_ID = re.compile(r"^\d{1,20}(-\d{1,20})?$")
+_FIELDS = ("request", "status", "attempts", "turns", "created_ms", "started_ms", "finished_ms")
 
 
 def run_key(run_id: str) -> str:
@@ -152,40 +164,374 @@ return status
 )
 
 
-@dataclass(frozen=True)
-class Scripts:
-    submit: AsyncScript
-    start: AsyncScript
-    checkpoint: AsyncScript
-    emit: AsyncScript
-    heartbeat: AsyncScript
-    release: AsyncScript
-    finish: AsyncScript
-    cancel: AsyncScript
+class RunNotFound(LookupError):
+    """No such run (never submitted, or expired)."""
 
-    @classmethod
-    def register(cls, redis: "Redis") -> "Scripts":
-        return cls(
-            *(
-                redis.register_script(s)
-                for s in (SUBMIT, START, CHECKPOINT, EMIT, HEARTBEAT, RELEASE, FINISH, CANCEL)
-            )
+
+class Backlog(BaseModel):
+    waiting: int
+    """Submitted, not yet delivered to a worker."""
+    running: int
+    """Delivered to a worker, not finished."""
+
+
+Claim = Literal["held", "cancel", "lost"]
+"""A worker's hold on a run: still its own, its own with a cancellation asked, or taken
+over by another worker (stop at once)."""
+Cancelled = Literal["missing", "cancelled", "requested", "finished"]
+"""A cancellation: no such run, ended while queued, flagged for its worker, or the run had
+already finished."""
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """A stream entry given to a worker: a run to start, or resume."""
+
+    entry: str
+    run_id: str | None
+    """None for an entry that names no valid run (to be dropped)."""
+    trace: dict[str, str]
+
+
+@dataclass(frozen=True)
+class Started:
+    """The run is this worker's now."""
+
+    attempts: int
+    now_ms: int
+    created_ms: int
+    cancel_requested: bool
+    request_json: bytes
+    checkpoint_json: bytes | None
+
+    def read(self) -> tuple[RunRequest, RunState]:
+        """The request and the state to go on from (a fresh one before the first
+        checkpoint). Raises ValidationError for one that can't be read."""
+        request = RunRequest.model_validate_json(self.request_json)
+        if self.checkpoint_json:
+            return request, RunState.model_validate_json(self.checkpoint_json)
+        return request, RunState(
+            question=request.question, images=request.images, options=request.options
         )
 
 
-async def ensure_group(redis: "Redis") -> None:
-    """Create the consumer group (and the stream) unless they exist: idempotent."""
-    try:
-        await redis.xgroup_create(STREAM, GROUP, id="0", mkstream=True)
-    except ResponseError as exc:
-        if "BUSYGROUP" not in str(exc):
-            raise
+@dataclass(frozen=True)
+class EventBatch:
+    events: list[RunEvent]
+    last: str
+    """The id to read on from (past entries that were not ours, too)."""
+    ended: bool
+    """`run.finished` was among them: nothing follows."""
 
 
-async def redis_now_ms(redis: "Redis") -> int:
-    seconds, micros = await redis.time()
-    return int(seconds) * 1000 + int(micros) // 1000
+class RunStore:
+    """Runs in Redis, as typed operations. `ttl_s`: how long a run, its events and its
+    images are kept (`ORCH_RUN_TTL_S`)."""
+
+    def __init__(self, redis: "Redis", *, ttl_s: int = RUN_TTL_S) -> None:
+        self.redis = redis
+        self.ttl_s = ttl_s
+        register = redis.register_script
+        self._submit, self._start, self._checkpoint = (
+            register(x) for x in (SUBMIT, START, CHECKPOINT)
+        )
+        self._emit, self._heartbeat, self._release = (
+            register(x) for x in (EMIT, HEARTBEAT, RELEASE)
+        )
+        self._finish, self._cancel = register(FINISH), register(CANCEL)
+
+    # Submitters
+
+    async def submit(self, run_id: str, request: RunRequest, trace: dict[str, str]) -> bool:
+        """Queue a run; False when the id exists already (nothing more is queued)."""
+        reply = await self._submit(
+            keys=[run_key(run_id), STREAM],
+            args=[run_id, request.model_dump_json(), dumps(trace), self.ttl_s],
+        )
+        return int(reply[0]) == 1
+
+    async def info(self, run_id: str) -> RunInfo:
+        key = run_key(run_id)
+        async with self.redis.pipeline(transaction=True) as pipe:
+            pipe.hmget(key, _FIELDS)
+            pipe.hexists(key, "cancel")
+            pipe.hget(key, "result")
+            fields, cancel, result = await pipe.execute()
+        values = dict(zip(_FIELDS, fields, strict=True))
+        if values["request"] is None:
+            raise RunNotFound(run_id)
+        parsed = RunResult.model_validate_json(result) if result else None
+        return RunInfo(
+            id=run_id,
+            status=values["status"].decode(),
+            request=RunRequest.model_validate_json(values["request"]),
+            attempts=int(values["attempts"] or 0),
+            turns=len(parsed.trajectory) if parsed else int(values["turns"] or 0),
+            created_at=_seconds(values["created_ms"]) or 0.0,
+            started_at=_seconds(values["started_ms"]),
+            finished_at=_seconds(values["finished_ms"]),
+            cancel_requested=bool(cancel),
+            result=parsed,
+        )
+
+    async def exists(self, run_id: str) -> bool:
+        return bool(await self.redis.exists(run_key(run_id)))
+
+    async def events(self, run_id: str, after: str, *, block_ms: int) -> EventBatch:
+        """The run's events after the id `after`, waiting up to `block_ms` for one."""
+        reply: Any = await self.redis.xread({events_key(run_id): after}, count=100, block=block_ms)
+        events: list[RunEvent] = []
+        last, ended = after, False
+        for entry, fields in reply[0][1] if reply else []:
+            last = entry.decode()
+            event = _event(last, fields)
+            if event is not None:
+                events.append(event)
+            if fields.get(b"type") == b"run.finished":
+                ended = True
+                break
+        return EventBatch(events, last, ended)
+
+    async def cancel(self, run_id: str) -> Cancelled:
+        """End a queued run now, or flag a running one for its worker."""
+        created, now_ms = await self.redis.hget(run_key(run_id), "created_ms"), 0
+        if created is not None:
+            now_ms = await self.now_ms()
+        queue_s = max(0.0, (now_ms - int(created or 0)) / 1000)
+        result = RunResult.empty(
+            "cancelled", "cancelled before a worker started it", queue_s=queue_s
+        )
+        answer = await self._cancel(
+            keys=[run_key(run_id), STREAM, events_key(run_id)],
+            args=[
+                GROUP,
+                "cancelled",
+                result.model_dump_json(),
+                _finished(result),
+                self.ttl_s,
+                EVENTS_MAXLEN,
+            ],
+        )
+        outcome = answer.decode()
+        return outcome if outcome in ("missing", "cancelled", "requested") else "finished"
+
+    async def finished(self, run_ids: Sequence[str]) -> set[str]:
+        """Which of these runs have ended, or no longer exist (expired)."""
+        async with self.redis.pipeline(transaction=False) as pipe:
+            for run_id in run_ids:
+                pipe.hget(run_key(run_id), "status")
+            statuses = await pipe.execute()
+        return {
+            run_id
+            for run_id, status in zip(run_ids, statuses, strict=True)
+            if status is None or status.decode() in FINAL_STATUSES
+        }
+
+    async def workers(self) -> list[str]:
+        """The workers that renewed their runs within the visibility timeout."""
+        names: list[Any] = await self.redis.zrangebyscore(WORKERS, await self.now_ms(), "+inf")
+        return [name.decode() for name in names]
+
+    async def backlog(self) -> Backlog:
+        """The queue's depth, for admission control and autoscaling."""
+        async with self.redis.pipeline(transaction=False) as pipe:
+            pipe.xlen(STREAM)
+            pipe.xpending(STREAM, GROUP)
+            length, pending = await pipe.execute(raise_on_error=False)
+        running = int(pending["pending"]) if isinstance(pending, dict) else 0
+        return Backlog(waiting=max(0, int(length) - running), running=running)
+
+    async def final(self, run_id: str) -> tuple[RunState | None, RunResult | None]:
+        """A finished run's final state (None if it ended before its first turn) and result
+        (None while it runs, or once it expired)."""
+        state, result = await self.redis.hmget(run_key(run_id), ["state", "result"])
+        if result is None:
+            return None, None
+        return (
+            RunState.model_validate_json(state) if state else None,
+            RunResult.model_validate_json(result),
+        )
+
+    async def now_ms(self) -> int:
+        seconds, micros = await self.redis.time()
+        return int(seconds) * 1000 + int(micros) // 1000
+
+    # Workers
+
+    async def ensure_group(self) -> None:
+        """Create the consumer group (and the stream) unless they exist: idempotent."""
+        try:
+            await self.redis.xgroup_create(STREAM, GROUP, id="0", mkstream=True)
+        except ResponseError as exc:
+            if "BUSYGROUP" not in str(exc):
+                raise
+
+    async def deliveries(self, worker: str, count: int, *, block_ms: int) -> list[Delivery]:
+        """New entries for `worker`, waiting up to `block_ms` for one."""
+        try:
+            reply: Any = await self.redis.xreadgroup(
+                GROUP, worker, {STREAM: ">"}, count=count, block=block_ms
+            )
+        except ResponseError as exc:
+            if "NOGROUP" not in str(exc):
+                raise
+            await self.ensure_group()  # first start, or the stream was deleted
+            return []
+        return [_delivery(entry, fields) for _, entries in reply or [] for entry, fields in entries]
+
+    async def reclaim(
+        self, worker: str, *, idle_ms: int, count: int, cursor: str
+    ) -> tuple[str, list[Delivery]]:
+        """Entries no worker renewed for `idle_ms`, now `worker`'s; and the scan's next
+        cursor. An entry deleted meanwhile comes back with no run (to be dropped)."""
+        next_cursor, claimed, *_ = await self.redis.xautoclaim(
+            STREAM, GROUP, worker, idle_ms, start_id=cursor, count=count
+        )
+        return _text(next_cursor), [_delivery(entry, fields) for entry, fields in claimed]
+
+    async def start(self, run_id: str, worker: str) -> Started | None:
+        """Take the run for `worker`; None when it finished (say, cancelled while queued)
+        or no longer exists."""
+        reply = await self._start(keys=[run_key(run_id)], args=[worker, self.ttl_s])
+        if reply[0] != b"run":
+            return None
+        return Started(
+            attempts=int(reply[1]),
+            now_ms=int(reply[2]),
+            request_json=reply[3],
+            checkpoint_json=reply[4] or None,
+            created_ms=int(reply[5]),
+            cancel_requested=bool(reply[6]),
+        )
+
+    async def checkpoint(self, run_id: str, worker: str, body: str, *, turns: int) -> Claim:
+        """Save the run's state (`body`, a serialised `RunState`) as its checkpoint."""
+        answer = await self._checkpoint(
+            keys=[run_key(run_id)], args=[worker, body, turns, self.ttl_s]
+        )
+        return _claim(answer)
+
+    async def emit(self, run_id: str, worker: str, event: Event) -> bool:
+        """Append an event of the run's owner; False when `worker` lost the run."""
+        added = await self._emit(
+            keys=[run_key(run_id), events_key(run_id)],
+            args=[worker, event.type, event.model_dump_json(), self.ttl_s, EVENTS_MAXLEN],
+        )
+        return int(added) == 1
+
+    async def renew(self, worker: str, runs: Sequence[tuple[str, str]]) -> list[Claim]:
+        """Renew the claims of `runs` (run id, entry) in one round trip, in order."""
+        async with self.redis.pipeline(transaction=False) as pipe:
+            for run_id, entry in runs:
+                await self._heartbeat(
+                    keys=[run_key(run_id), STREAM], args=[worker, GROUP, entry], client=pipe
+                )
+            answers = await pipe.execute()
+        return [_claim(answer) for answer in answers]
+
+    async def release(self, run_id: str, worker: str, entry: str, *, idle_ms: int) -> bool:
+        """Hand a run back (a worker shutting down): resumed elsewhere at once."""
+        done = await self._release(
+            keys=[run_key(run_id), STREAM], args=[worker, GROUP, entry, idle_ms]
+        )
+        return int(done) == 1
+
+    async def finish(
+        self, run_id: str, worker: str, result: RunResult, state: RunState | None
+    ) -> bool:
+        """Store the result and the final state, ack the entry, append `run.finished`, in one
+        step; False when `worker` lost the run."""
+        done = await self._finish(
+            keys=[run_key(run_id), STREAM, events_key(run_id)],
+            args=[
+                worker,
+                GROUP,
+                result.status,
+                result.model_dump_json(),
+                _finished(result),
+                self.ttl_s,
+                EVENTS_MAXLEN,
+                state.model_dump_json() if state is not None else "",
+            ],
+        )
+        return int(done) == 1
+
+    async def drop(self, entry: str) -> None:
+        async with self.redis.pipeline(transaction=True) as pipe:
+            pipe.xack(STREAM, GROUP, entry)
+            pipe.xdel(STREAM, entry)
+            await pipe.execute()
+
+    async def hand_back(self, worker: str, entry: str, *, idle_ms: int) -> None:
+        """An entry `worker` won't run: marked idle, so the next reclaim anywhere takes it."""
+        await self.redis.xclaim(STREAM, GROUP, worker, 0, [entry], idle=idle_ms, justid=True)
+
+    async def publish(self, worker: str, *, alive_ms: int) -> tuple[int, int]:
+        """Mark `worker` alive for `alive_ms`, forget the dead; the group's (lag, pending)."""
+        now_ms = await self.now_ms()
+        async with self.redis.pipeline(transaction=False) as pipe:
+            pipe.zadd(WORKERS, {worker: now_ms + alive_ms})
+            pipe.zremrangebyscore(WORKERS, "-inf", now_ms)
+            pipe.xinfo_groups(STREAM)
+            *_, groups = await pipe.execute()
+        for group in groups:
+            if group.get("name") in (GROUP, GROUP.encode()):
+                return int(group.get("lag") or 0), int(group.get("pending") or 0)
+        return 0, 0
+
+    async def leave(self, worker: str) -> None:
+        """Forget `worker`, and delete its consumer once it holds nothing (restarts don't
+        pile them up)."""
+        await self.redis.zrem(WORKERS, worker)
+        pending = await self.redis.xpending_range(
+            STREAM, GROUP, min="-", max="+", count=1, consumername=worker
+        )
+        if not pending:
+            await self.redis.xgroup_delconsumer(STREAM, GROUP, worker)
 
 
 def dumps(data: Any) -> str:
     return json.dumps(data, ensure_ascii=False, separators=(",", ":"))
+
+
+def _finished(result: RunResult) -> str:
+    return RunFinished.model_validate(result, from_attributes=True).model_dump_json()
+
+
+_CLAIMS: dict[int, Claim] = {-1: "lost", 0: "held", 1: "cancel"}
+
+
+def _claim(answer: Any) -> Claim:
+    return _CLAIMS[int(answer)]
+
+
+def _event(entry: str, fields: dict[bytes, bytes]) -> RunEvent | None:
+    try:
+        return RunEvent(id=entry, data=EVENT.validate_json(fields[b"data"]))
+    except (KeyError, ValidationError):
+        return None  # not one of ours: skipped rather than ending the reader
+
+
+def _delivery(entry: bytes | str, fields: dict[bytes, bytes] | None) -> Delivery:
+    run_id = (fields or {}).get(b"run", b"").decode(errors="replace")
+    return Delivery(
+        entry=_text(entry),
+        run_id=run_id if RUN_ID.match(run_id) else None,
+        trace=_carrier((fields or {}).get(b"trace", b"{}")),
+    )
+
+
+def _carrier(trace: bytes) -> dict[str, str]:
+    try:
+        carrier = json.loads(trace)
+    except ValueError:
+        return {}
+    return {str(k): str(v) for k, v in carrier.items()} if isinstance(carrier, dict) else {}
+
+
+def _text(value: bytes | str) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _seconds(ms: bytes | None) -> float | None:
+    return int(ms) / 1000 if ms else None

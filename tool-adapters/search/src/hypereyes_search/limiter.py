@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 from redis.asyncio import Redis
 
+from hypereyes.redis_client import LUA_NOW_MS
 from hypereyes_search import metrics
 
 log = logging.getLogger(__name__)
@@ -32,9 +33,9 @@ log = logging.getLogger(__name__)
 DEFAULT_KEY = "hx:limit:search:inflight"
 MAX_HANDOFFS = 16
 
-_ACQUIRE = """
-local t = redis.call('TIME')
-local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000)
+_ACQUIRE = (
+    LUA_NOW_MS
+    + """
 local ttl = tonumber(ARGV[2])
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now)
 if redis.call('ZCARD', KEYS[1]) < tonumber(ARGV[1]) then
@@ -44,11 +45,12 @@ if redis.call('ZCARD', KEYS[1]) < tonumber(ARGV[1]) then
 end
 return 0
 """
+)
 
 # Renews the leases still present; answers 1 or 0 per lease, in order.
-_RENEW = """
-local t = redis.call('TIME')
-local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000)
+_RENEW = (
+    LUA_NOW_MS
+    + """
 local ttl = tonumber(ARGV[1])
 local alive = {}
 for i = 2, #ARGV do
@@ -63,6 +65,7 @@ end
 redis.call('PEXPIRE', KEYS[1], ttl * 2)
 return alive
 """
+)
 
 
 class Overloaded(Exception):
