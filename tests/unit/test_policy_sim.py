@@ -4,7 +4,7 @@ import random
 
 from PIL import Image
 
-from hypereyes_policy_sim.api import ChatRequest, Message
+from hypereyes.openai_chat import ChatMessage, VLLMChatRequest
 from hypereyes_policy_sim.latency import timing
 from hypereyes_policy_sim.policies.grid import grid_cells
 from hypereyes_policy_sim.settings import SimSettings
@@ -28,8 +28,8 @@ def test_a_photo_is_not_a_mosaic() -> None:
     assert grid_cells(Image.new("RGB", (50, 50), "white")) == []
 
 
-def request(**fields: object) -> ChatRequest:
-    return ChatRequest.model_validate(
+def request(**fields: object) -> VLLMChatRequest:
+    return VLLMChatRequest.model_validate(
         {"model": "m", "messages": [{"role": "user", "content": "q"}], **fields}
     )
 
@@ -54,7 +54,10 @@ def test_token_counts_are_the_documented_approximation() -> None:
     assert text_tokens("abcd") == 1 and text_tokens("abcde") == 2
     assert image_tokens(1024, 1024) == 1024 and image_tokens(1, 1) == 1
     assert image_tokens(1280, 960) == 40 * 30  # 32×32 px per token
-    messages = [Message(role="system", content="x" * 40), Message(role="user", content="hi")]
+    messages = [
+        ChatMessage(role="system", content="x" * 40),
+        ChatMessage(role="user", content="hi"),
+    ]
     assert prompt_tokens(messages) == (4 + 10) + (4 + 1)
 
 

@@ -6,20 +6,28 @@ back off (full jitter) on 429, 5xx, timeouts and connection errors only.
 """
 
 import asyncio
-import json
 from dataclasses import dataclass
 from typing import Any
 
 import httpx
 from opentelemetry import trace
+from pydantic import TypeAdapter, ValidationError
 from tenacity import AsyncRetrying, retry_if_exception, stop_after_attempt, wait_random_exponential
 
+from hypereyes.openai_chat import (
+    ChatCompletion,
+    ChatMessage,
+    OpenAIErrorResponse,
+    StructuredOutputs,
+    VLLMChatRequest,
+)
 from hypereyes.protocol.actions import clean_text
 from hypereyes.protocol.constraints import actions, answer_only
 from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.settings import OrchestratorSettings
 
 STOPS = ["</tool_call>", "</answer>"]
+_MESSAGES = TypeAdapter(list[ChatMessage])
 _tracer = trace.get_tracer(__name__)
 
 
@@ -60,21 +68,17 @@ class PolicyClient:
         self, messages: list[dict[str, Any]], options: RunOptions, *, last: bool = False
     ) -> Completion:
         """One turn. `last`: no tool call is allowed any more (the answer is due)."""
-        body: dict[str, Any] = {
-            "model": self.model,
-            "messages": messages,
-            "temperature": options.temperature,
-            "top_p": options.top_p,
-            "max_tokens": options.max_tokens_per_turn,
-            "stop": STOPS,
-            "include_stop_str_in_output": True,
-            **({"seed": options.seed} if options.seed is not None else {}),
-        }
-        if self._settings.POLICY_CONSTRAINED_DECODING == "actions":
-            grammar = answer_only if last else actions
-            body["structured_outputs"] = {
-                "regex": grammar(self._settings.POLICY_CONSTRAINED_MAX_CHARS)
-            }
+        request = VLLMChatRequest(
+            model=self.model,
+            messages=_MESSAGES.validate_python(messages),
+            temperature=options.temperature,
+            top_p=options.top_p,
+            max_tokens=options.max_tokens_per_turn,
+            stop=STOPS,
+            include_stop_str_in_output=True,
+            seed=options.seed,
+            structured_outputs=self._grammar(last),
+        )
         retrying = AsyncRetrying(
             stop=stop_after_attempt(self._settings.POLICY_MAX_RETRIES + 1),
             wait=wait_random_exponential(multiplier=self._settings.POLICY_BACKOFF_S, max=10),
@@ -89,17 +93,27 @@ class PolicyClient:
             try:
                 async for attempt in retrying:
                     with attempt:
-                        completion = await self._post(body)
+                        completion = await self._post(request)
             except _Retryable as exc:
                 raise PolicyUnavailable(str(exc)) from None
             span.set_attribute("gen_ai.usage.input_tokens", completion.prompt_tokens)
             span.set_attribute("gen_ai.usage.output_tokens", completion.completion_tokens)
             return completion
 
-    async def _post(self, body: dict[str, Any]) -> Completion:
+    def _grammar(self, last: bool) -> StructuredOutputs | None:
+        """The action grammar (answer-only when the answer is due) under constrained decoding."""
+        if self._settings.POLICY_CONSTRAINED_DECODING != "actions":
+            return None
+        grammar = answer_only if last else actions
+        return StructuredOutputs(regex=grammar(self._settings.POLICY_CONSTRAINED_MAX_CHARS))
+
+    async def _post(self, request: VLLMChatRequest) -> Completion:
         try:
-            # Off the event loop: the body carries every attached image as base64.
-            content = await asyncio.to_thread(json.dumps, body)
+            # Off the event loop: the body carries every attached image as base64. What was
+            # not set (or is None) is not sent: vLLM's defaults apply.
+            content = await asyncio.to_thread(
+                request.model_dump_json, exclude_unset=True, exclude_none=True
+            )
             response = await self._http.post(
                 "/chat/completions", content=content, headers={"content-type": "application/json"}
             )
@@ -111,33 +125,31 @@ class PolicyClient:
             raise _Retryable(f"the policy is unreachable ({type(exc).__name__})") from None
         if response.status_code == 429 or response.status_code >= 500:
             raise _Retryable(f"the policy answered {response.status_code}")
-        data = _json(response)
         if response.status_code != 200:
-            error = data.get("error")
-            message = error.get("message") if isinstance(error, dict) else response.text[:200]
-            raise PolicyError(f"the policy refused the turn ({response.status_code}): {message}")
-        try:
-            choice = data["choices"][0]
-            usage = data["usage"]
-            details = usage.get("prompt_tokens_details") or {}
-            cached = details.get("cached_tokens")
-            return Completion(
-                text=clean_text(str(choice["message"]["content"] or "")),
-                prompt_tokens=int(usage["prompt_tokens"]),
-                completion_tokens=int(usage["completion_tokens"]),
-                finish_reason=str(choice.get("finish_reason")),
-                cached_tokens=int(cached) if cached is not None else None,
+            raise PolicyError(
+                f"the policy refused the turn ({response.status_code}): {_error(response)}"
             )
-        except (KeyError, IndexError, TypeError, ValueError):
+        try:
+            answer = ChatCompletion.model_validate_json(response.content)
+            choice = answer.choices[0]
+        except (ValidationError, IndexError):
             raise PolicyError("the policy's answer is not a chat completion") from None
+        details = answer.usage.prompt_tokens_details
+        return Completion(
+            text=clean_text(choice.message.content or ""),
+            prompt_tokens=answer.usage.prompt_tokens,
+            completion_tokens=answer.usage.completion_tokens,
+            finish_reason=str(choice.finish_reason),
+            cached_tokens=details.cached_tokens if details else None,
+        )
 
     async def aclose(self) -> None:
         await self._http.aclose()
 
 
-def _json(response: httpx.Response) -> dict[str, Any]:
+def _error(response: httpx.Response) -> str:
+    """The message of an OpenAI-shaped error body, else the start of the body."""
     try:
-        data = response.json()
-    except ValueError:
-        return {}
-    return data if isinstance(data, dict) else {}
+        return OpenAIErrorResponse.model_validate_json(response.content).error.message
+    except ValidationError:
+        return response.text[:200]

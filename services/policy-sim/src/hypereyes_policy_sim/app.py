@@ -8,9 +8,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
 from hypereyes.errors import describe_location
+from hypereyes.openai_chat import ModelCard, ModelList, VLLMChatRequest
 from hypereyes.telemetry import mount_metrics
 from hypereyes_policy_sim import __version__
-from hypereyes_policy_sim.api import ChatRequest, ModelCard, ModelList, OpenAIErrorResponse
+from hypereyes_policy_sim.api import ErrorResponse
 from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_policy_sim.simulator import SimError, Simulator
 
@@ -18,7 +19,7 @@ log = logging.getLogger("hypereyes_policy_sim")
 
 
 def _error(status: int, message: str, type: str = "BadRequestError") -> JSONResponse:
-    return JSONResponse(OpenAIErrorResponse.of(status, message, type), status)
+    return JSONResponse(ErrorResponse.of(status, message, type), status)
 
 
 def create_app(settings: SimSettings) -> FastAPI:
@@ -47,12 +48,15 @@ def create_app(settings: SimSettings) -> FastAPI:
     @app.get("/v1/models")
     async def models() -> ModelList:
         card = ModelCard(
-            id=simulator.model, created=int(time.time()), max_model_len=settings.SIM_MAX_MODEL_LEN
+            id=simulator.model,
+            created=int(time.time()),
+            owned_by="hypereyes-policy-sim",
+            max_model_len=settings.SIM_MAX_MODEL_LEN,
         )
         return ModelList(data=[card])
 
     @app.post("/v1/chat/completions", response_model=None)
-    async def chat(request: ChatRequest) -> Response:
+    async def chat(request: VLLMChatRequest) -> Response:
         try:
             plan = await simulator.plan(request)
         except SimError as exc:
@@ -62,6 +66,8 @@ def create_app(settings: SimSettings) -> FastAPI:
             events = simulator.stream(plan, include_usage=include_usage)
             return StreamingResponse(events, media_type="text/event-stream")
         completion = await simulator.complete(plan)
-        return Response(completion.model_dump_json(), media_type="application/json")
+        return Response(
+            completion.model_dump_json(exclude_none=True), media_type="application/json"
+        )
 
     return app

@@ -14,18 +14,18 @@ from dataclasses import dataclass
 from typing import Literal
 
 from hypereyes.images import ImageError
-from hypereyes_policy_sim import metrics
-from hypereyes_policy_sim.api import (
+from hypereyes.openai_chat import (
     AssistantMessage,
     ChatCompletion,
     ChatCompletionChunk,
-    ChatRequest,
     Choice,
     ChunkChoice,
     Delta,
     Usage,
+    VLLMChatRequest,
     completion_id,
 )
+from hypereyes_policy_sim import metrics
 from hypereyes_policy_sim.latency import timing
 from hypereyes_policy_sim.policies import Policy, PolicyError
 from hypereyes_policy_sim.policies.heuristic import HeuristicPolicy
@@ -55,7 +55,7 @@ class Plan:
     itl_s: float
 
 
-def cut(text: str, request: ChatRequest) -> tuple[str, FinishReason]:
+def cut(text: str, request: VLLMChatRequest) -> tuple[str, FinishReason]:
     """Apply `stop` (keeping the stop string with include_stop_str_in_output, as vLLM
     does) and the token limit."""
     ends = [(at + len(stop), at) for stop in request.stops if stop and (at := text.find(stop)) >= 0]
@@ -90,10 +90,12 @@ class Simulator:
             metrics.INJECTED_FAULTS.labels(fault).inc()
         return hit
 
-    async def plan(self, request: ChatRequest) -> Plan:
+    async def plan(self, request: VLLMChatRequest) -> Plan:
         settings = self._settings
         if request.model != self.model:
             raise SimError(404, f"The model `{request.model}` does not exist.", "NotFoundError")
+        if (request.n or 1) > 1:
+            raise SimError(400, "n: the simulator makes one choice per request (n = 1)")
         try:
             prompt = prompt_tokens(request.messages)
         except ImageError as exc:
@@ -119,9 +121,7 @@ class Simulator:
         completion = text_tokens(text)
         delay = timing(settings, prompt, self._running + 1, self._rng)
         slow_s = settings.SIM_SLOW_MS / 1000 if self._draw(settings.SIM_SLOW_RATE, "slow") else 0
-        usage = Usage(
-            prompt_tokens=prompt, completion_tokens=completion, total_tokens=prompt + completion
-        )
+        usage = Usage.count(prompt, completion)
         return Plan(text, finish, usage, wait_s=delay.ttft_s + slow_s, itl_s=delay.itl_s)
 
     @contextlib.contextmanager

@@ -8,6 +8,7 @@ import base64
 import binascii
 import io
 import math
+from collections.abc import Sequence
 
 from PIL import Image
 
@@ -18,7 +19,7 @@ from hypereyes.images import (
     decode_image,
     visual_tokens,
 )
-from hypereyes_policy_sim.api import Message
+from hypereyes.openai_chat import ChatMessage
 
 CHARS_PER_TOKEN = 4
 TOKENS_PER_MESSAGE = 4
@@ -66,7 +67,7 @@ def image_size(url: str) -> tuple[int, int]:
     return width, height
 
 
-def prompt_tokens(messages: list[Message]) -> int:
+def prompt_tokens(messages: Sequence[ChatMessage]) -> int:
     total = 0
     for message in messages:
         total += TOKENS_PER_MESSAGE + text_tokens(message.text())

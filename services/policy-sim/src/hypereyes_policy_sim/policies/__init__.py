@@ -2,7 +2,7 @@
 
 from typing import Protocol
 
-from hypereyes_policy_sim.api import ChatRequest
+from hypereyes.openai_chat import VLLMChatRequest
 
 
 class PolicyError(ValueError):
@@ -10,6 +10,6 @@ class PolicyError(ValueError):
 
 
 class Policy(Protocol):
-    def next_turn(self, request: ChatRequest) -> str:
+    def next_turn(self, request: VLLMChatRequest) -> str:
         """The assistant's next turn, in the HyperEyes action format."""
         ...

@@ -12,8 +12,9 @@ observation profiles (`hypereyes` and `plain`).
 
 import json
 import re
+from collections.abc import Sequence
 
-from hypereyes_policy_sim.api import ChatRequest, Message
+from hypereyes.openai_chat import ChatMessage, VLLMChatRequest
 from hypereyes_policy_sim.policies import PolicyError
 from hypereyes_policy_sim.policies.grid import grid_cells
 from hypereyes_policy_sim.tokens import decode_data_url
@@ -46,7 +47,7 @@ def _tool_call(name: str, arguments: dict[str, object]) -> str:
 
 
 class HeuristicPolicy:
-    def next_turn(self, request: ChatRequest) -> str:
+    def next_turn(self, request: VLLMChatRequest) -> str:
         user = next((m for m in request.messages if m.role == "user"), None)
         if user is None:
             raise PolicyError("the conversation has no user message")
@@ -60,7 +61,7 @@ class HeuristicPolicy:
             return self._look(user)
         return self._answer(request.messages)
 
-    def _look(self, user: Message) -> str:
+    def _look(self, user: ChatMessage) -> str:
         urls = user.image_urls()
         if not urls:
             return (
@@ -77,7 +78,7 @@ class HeuristicPolicy:
             "</reason>" + _tool_call("image_search", {"image_id": "img_0", "area": cells})
         )
 
-    def _titles(self, messages: list[Message]) -> list[str]:
+    def _titles(self, messages: Sequence[ChatMessage]) -> list[str]:
         """The best title of every image block in the latest observation."""
         titles = []
         for _, block in _IMAGE_BLOCK.findall(messages[-1].text()):
@@ -94,7 +95,7 @@ class HeuristicPolicy:
             + _tool_call("text_search", {"input": queries})
         )
 
-    def _answer(self, messages: list[Message]) -> str:
+    def _answer(self, messages: Sequence[ChatMessage]) -> str:
         contents = [
             m.group(1).strip()
             for message in reversed(messages)

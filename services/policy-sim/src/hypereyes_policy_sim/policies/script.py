@@ -10,7 +10,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ValidationError
 
-from hypereyes_policy_sim.api import ChatRequest
+from hypereyes.openai_chat import VLLMChatRequest
 from hypereyes_policy_sim.policies import PolicyError
 
 
@@ -33,7 +33,7 @@ class ScriptPolicy:
                 ) from exc
             self._turns[entry.question.strip()] = entry.turns
 
-    def next_turn(self, request: ChatRequest) -> str:
+    def next_turn(self, request: VLLMChatRequest) -> str:
         user = next((m for m in request.messages if m.role == "user"), None)
         question = user.text().strip() if user else ""
         turns = self._turns.get(question)
