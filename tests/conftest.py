@@ -1,13 +1,17 @@
-"""Fixtures shared by every tier: a real Redis server for the session, real processes."""
+"""Fixtures shared by every tier: a real Redis server for the session, real processes.
 
-from collections.abc import Callable, Iterator
+In-process services (ASGI apps in the test's event loop) and the engine factory are in
+`tests/integration/conftest.py`."""
+
+from collections.abc import AsyncIterator, Callable, Iterator
 
 import httpx
 import pytest
 import redis
+from redis.asyncio import Redis
 
 from hypereyes.supervisor import Process, redis_server
-from tests.procs import start_fake_serpapi, start_search_adapter
+from tests.procs import Processes, start_fake_serpapi, start_policy_sim, start_search_adapter
 
 FAKE_SERPAPI_KEY = "test-key"
 
@@ -25,6 +29,30 @@ def redis_sync(redis_url: str) -> Iterator[redis.Redis]:
     client.flushall()
     yield client
     client.close()
+
+
+@pytest.fixture
+async def redis_async(redis_sync: redis.Redis, redis_url: str) -> AsyncIterator[Redis]:
+    """An asyncio client of a Redis emptied for this test."""
+    connection = Redis.from_url(redis_url)
+    yield connection
+    await connection.aclose()
+
+
+@pytest.fixture(scope="session")
+def adapter(redis_url: str) -> Iterator[str]:
+    """A search-adapter process on the demo corpus (the local backend), for the session."""
+    proc, url = start_search_adapter({"REDIS_URL": redis_url})
+    yield url
+    proc.stop()
+
+
+@pytest.fixture(scope="session")
+def heuristic_sim() -> Iterator[str]:
+    """A policy-sim process with its heuristic policy, for the session: its POLICY_URL."""
+    proc, url = start_policy_sim({})
+    yield f"{url}/v1"
+    proc.stop()
 
 
 @pytest.fixture(scope="session")
@@ -45,20 +73,23 @@ AdapterFactory = Callable[..., tuple[Process, str]]
 
 
 @pytest.fixture
-def start_adapter(redis_sync: redis.Redis, redis_url: str) -> Iterator[AdapterFactory]:
+def processes() -> Iterator[Processes]:
+    """Processes this test starts (`processes.keep(start_…(env))`), stopped after it."""
+    procs = Processes()
+    yield procs
+    procs.stop_all()
+
+
+@pytest.fixture
+def start_adapter(redis_sync: redis.Redis, redis_url: str, processes: Processes) -> AdapterFactory:
     """Start search-adapter processes (`start_adapter(**env)`); all stopped after the test."""
-    started: list[Process] = []
 
     def start(**env: str | int | float) -> tuple[Process, str]:
-        proc, url = start_search_adapter(
-            {"REDIS_URL": redis_url, **{k: str(v) for k, v in env.items()}}
+        return processes.keep(
+            start_search_adapter({"REDIS_URL": redis_url, **{k: str(v) for k, v in env.items()}})
         )
-        started.append(proc)
-        return proc, url
 
-    yield start
-    for proc in started:
-        proc.stop()
+    return start
 
 
 @pytest.fixture

@@ -53,3 +53,19 @@ def start_worker(env: dict[str, str], port: int | None = None) -> tuple[Process,
 def start_gateway(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
     """The gateway; `env` needs REDIS_URL and HYPEREYES_API_KEYS."""
     return start_service("gateway", "hypereyes_gateway", "/healthz", env, port)
+
+
+class Processes:
+    """Processes started for one test or module, stopped together at its end."""
+
+    def __init__(self) -> None:
+        self._procs: list[Process] = []
+
+    def keep(self, started: tuple[Process, str]) -> tuple[Process, str]:
+        """`keep(start_…(env))`: the started process and its URL, to stop later."""
+        self._procs.append(started[0])
+        return started
+
+    def stop_all(self) -> None:
+        for proc in reversed(self._procs):
+            proc.stop()

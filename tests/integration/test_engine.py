@@ -1,43 +1,34 @@
-"""The ReAct loop end to end: real policy-sim and search-adapter processes on a real Redis,
-the engine in-process (the durable worker that will host it is not built yet)."""
+"""The ReAct loop end to end: the engine in this process, policy-sim and the search adapter
+(on the demo corpus, on a real Redis) as ASGI apps in the test's event loop
+(`tests/integration/conftest.py`). The durable worker that hosts the engine is tested in
+`test_worker.py`.
+
+Process-level, where processes or sockets matter:
+- `test_the_observation_is_byte_for_byte_the_protocols`: real policy-sim and adapter
+  processes over real HTTP, the whole path once;
+- `test_policy_unavailable_and_cancellation` and `test_a_failed_search_is_said_and_the_run_goes_on`:
+  a policy or an adapter that is down is a closed port (connection refused);
+- `test_a_region_whose_search_fails_is_said_and_the_others_are_searched`: an adapter process
+  on the SerpAPI backend, since the fake SerpAPI (a process) fetches the crops back from the
+  adapter's public URL.
+"""
 
 import asyncio
-import json
 import re
-from collections.abc import AsyncIterator, Iterator
-from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
 
-from demo.mosaics import HERE, MOSAICS
-from hypereyes.supervisor import Process, free_port
+from demo.mosaics import HERE, MOSAICS, Mosaic
+from hypereyes.supervisor import free_port
 from hypereyes_orchestrator.api import RunOptions
-from hypereyes_orchestrator.engine import Engine
-from hypereyes_orchestrator.policy import PolicyClient
-from hypereyes_orchestrator.settings import OrchestratorSettings
-from hypereyes_search.client import SearchClient
-from tests.procs import start_policy_sim, start_search_adapter
+from tests.conftest import AdapterFactory
+from tests.integration.conftest import EngineFactory, SimFactory
 
 SEARCH_HUBBLE = (
     '<reason>more</reason><tool_call>{"name": "text_search", '
     '"arguments": {"input": ["Hubble"]}}</tool_call>'
 )
-
-
-@pytest.fixture(scope="module")
-def adapter(redis_url: str) -> Iterator[str]:
-    proc, url = start_search_adapter({"REDIS_URL": redis_url})  # the local demo corpus
-    yield url
-    proc.stop()
-
-
-@pytest.fixture(scope="module")
-def heuristic_sim() -> Iterator[str]:
-    proc, url = start_policy_sim({})
-    yield f"{url}/v1"
-    proc.stop()
 
 
 def _set_event() -> asyncio.Event:
@@ -46,36 +37,12 @@ def _set_event() -> asyncio.Event:
     return event
 
 
-def script_sim(tmp_path: Path, turns: list[str], question: str) -> tuple[Process, str]:
-    script = tmp_path / "script.jsonl"
-    script.write_text(json.dumps({"question": question, "turns": turns}) + "\n")
-    proc, url = start_policy_sim({"SIM_POLICY": "script", "SIM_SCRIPT": str(script)})
-    return proc, f"{url}/v1"
-
-
-@pytest.fixture
-async def engine_for(adapter: str) -> AsyncIterator[Any]:
-    clients: list[Any] = []
-
-    def make(policy_url: str, search_url: str = adapter, retries: int = 0) -> Engine:
-        settings = OrchestratorSettings(
-            POLICY_URL=policy_url, POLICY_MAX_RETRIES=retries, POLICY_BACKOFF_S=0.01
-        )
-        policy, search = PolicyClient(settings), SearchClient(search_url)
-        clients.extend([policy, search])
-        return Engine(policy, search)
-
-    yield make
-    for client in clients:
-        await client.aclose()
-
-
 @pytest.mark.parametrize("mosaic", MOSAICS, ids=lambda m: m.file)
 async def test_a_mosaic_is_searched_wide_in_one_round_then_read_in_one(
-    mosaic: Any, engine_for: Any, heuristic_sim: str
+    mosaic: Mosaic, engine_for: EngineFactory, sim_app: SimFactory
 ) -> None:
     image = (HERE / mosaic.file).read_bytes()
-    result = await engine_for(heuristic_sim).run(mosaic.question, [image])
+    result = await engine_for(await sim_app()).run(mosaic.question, [image])
     n = len(mosaic.pictures)
     assert result.status == "completed" and result.answer
     assert result.tool_rounds == 2
@@ -95,10 +62,11 @@ async def test_a_mosaic_is_searched_wide_in_one_round_then_read_in_one(
 
 
 async def test_the_observation_is_byte_for_byte_the_protocols(
-    engine_for: Any, heuristic_sim: str
+    engine_for: EngineFactory, heuristic_sim: str, adapter: str
 ) -> None:
+    """Over real processes and sockets: policy-sim and the adapter as `python -m`."""
     mosaic = MOSAICS[0]  # Eileen Collins beside Grace Hopper
-    result = await engine_for(heuristic_sim).run(
+    result = await engine_for(heuristic_sim, adapter).run(
         mosaic.question, [(HERE / mosaic.file).read_bytes()]
     )
     user = result.messages[3]
@@ -118,14 +86,13 @@ async def test_the_observation_is_byte_for_byte_the_protocols(
     assert result.messages[0]["content"].startswith("You are a multimodal intelligent assistant")
 
 
-async def test_tool_budget_hints_and_exhaustion(engine_for: Any, tmp_path: Path) -> None:
-    proc, url = script_sim(tmp_path, [SEARCH_HUBBLE] * 4, "Keep searching?")
-    try:
-        result = await engine_for(url).run(
-            "Keep searching?", [], RunOptions(max_turns=6, max_tool_calls=2)
-        )
-    finally:
-        proc.stop()
+async def test_tool_budget_hints_and_exhaustion(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    sim = await sim_app([SEARCH_HUBBLE] * 4, "Keep searching?")
+    result = await engine_for(sim).run(
+        "Keep searching?", [], RunOptions(max_turns=6, max_tool_calls=2)
+    )
     assert result.status == "budget_exhausted"
     assert result.tool_rounds == 2 and len(result.trajectory) == 3
     first, second = (
@@ -141,40 +108,32 @@ async def test_tool_budget_hints_and_exhaustion(engine_for: Any, tmp_path: Path)
     assert result.error == "the policy called a tool with no tool calls left"
 
 
-async def test_a_malformed_turn_gets_one_repair(engine_for: Any, tmp_path: Path) -> None:
-    proc, url = script_sim(
-        tmp_path, ["<reason>hmm</reason>", "<reason>ok</reason><answer>42</answer>"], "Q?"
-    )
-    try:
-        repaired = await engine_for(url).run("Q?", [])
-    finally:
-        proc.stop()
+async def test_a_malformed_turn_gets_one_repair(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    sim = await sim_app(["<reason>hmm</reason>", "<reason>ok</reason><answer>42</answer>"])
+    repaired = await engine_for(sim).run("Q?", [])
     assert repaired.status == "completed" and repaired.answer == "42"
     assert [t.kind for t in repaired.trajectory] == ["malformed", "answer"]
     assert "neither an <answer> nor a <tool_call>" in repaired.messages[3]["content"]
     assert repaired.trajectory[0].observation == repaired.messages[3]["content"]
 
-    proc, url = script_sim(tmp_path, ["<reason>hmm</reason>", "still nothing"], "Q?")
-    try:
-        failed = await engine_for(url).run("Q?", [])
-    finally:
-        proc.stop()
+    sim = await sim_app(["<reason>hmm</reason>", "still nothing"])
+    failed = await engine_for(sim).run("Q?", [])
     assert failed.status == "failed" and failed.error is not None
     assert failed.error.startswith("two malformed turns")
 
 
-async def test_a_failed_search_is_said_and_the_run_goes_on(engine_for: Any, tmp_path: Path) -> None:
+async def test_a_failed_search_is_said_and_the_run_goes_on(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
     turns = [
         '<reason>r</reason><tool_call>{"name": "text_search", "arguments": {"input": ["x"]}}'
         "</tool_call>",
         "<reason>r</reason><answer>unknown</answer>",
     ]
-    proc, url = script_sim(tmp_path, turns, "Q?")
-    dead_adapter = f"http://127.0.0.1:{free_port()}"
-    try:
-        result = await engine_for(url, search_url=dead_adapter).run("Q?", [])
-    finally:
-        proc.stop()
+    dead_adapter = f"http://127.0.0.1:{free_port()}"  # a closed port
+    result = await engine_for(await sim_app(turns), dead_adapter).run("Q?", [])
     assert result.status == "completed"
     observation = result.messages[3]["content"][-1]["text"]
     assert "[查询词 1]: x 搜索结果:\n搜索失败: search adapter unreachable" in observation
@@ -182,32 +141,31 @@ async def test_a_failed_search_is_said_and_the_run_goes_on(engine_for: Any, tmp_
 
 
 async def test_unknown_tools_and_image_ids_are_observations_not_crashes(
-    engine_for: Any, tmp_path: Path
+    engine_for: EngineFactory, sim_app: SimFactory
 ) -> None:
     turns = [
         '<reason>r</reason><tool_call>{"name": "browse", "arguments": {}}</tool_call>',
         '<reason>r</reason><tool_call>{"name": "image_search", "arguments": {"image_id": "img_9"}}</tool_call>',
         "<reason>r</reason><answer>done</answer>",
     ]
-    proc, url = script_sim(tmp_path, turns, "Q?")
-    try:
-        result = await engine_for(url).run("Q?", [])
-    finally:
-        proc.stop()
+    result = await engine_for(await sim_app(turns)).run("Q?", [])
     assert result.status == "completed" and result.tool_rounds == 2
     assert result.messages[3]["content"][-1]["text"] == "Error: Unknown tool name: browse"
     assert result.messages[5]["content"][-1]["text"].startswith("<tool_response>图片ID img_9 无效")
 
 
-async def test_policy_unavailable_and_cancellation(engine_for: Any, heuristic_sim: str) -> None:
-    down = await engine_for(f"http://127.0.0.1:{free_port()}/v1", retries=1).run("Q?", [])
+async def test_policy_unavailable_and_cancellation(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    closed_port = f"http://127.0.0.1:{free_port()}/v1"
+    down = await engine_for(closed_port, retries=1).run("Q?", [])
     assert down.status == "failed" and down.error is not None and "unreachable" in down.error
-    cancelled = await engine_for(heuristic_sim).run("Q?", [], cancel=_set_event())
+    cancelled = await engine_for(await sim_app()).run("Q?", [], cancel=_set_event())
     assert cancelled.status == "cancelled" and cancelled.trajectory == []
 
 
 async def test_hostile_arguments_become_failed_boxes_and_queries(
-    engine_for: Any, tmp_path: Path
+    engine_for: EngineFactory, sim_app: SimFactory
 ) -> None:
     area = '[[NaN, 0, 1, 1], [true, 0, 1, 1], [1e400, 0, 1, 1], "x", [0, 0, 0.5, 1]]'
     turns = [
@@ -217,11 +175,8 @@ async def test_hostile_arguments_become_failed_boxes_and_queries(
         '{"input": ["Eileen Collins", "\\ud800 lone", "' + "x" * 1500 + '"]}}</tool_call>',
         "<reason>r</reason><answer>done</answer>",
     ]
-    proc, url = script_sim(tmp_path, turns, "Q?")
-    try:
-        result = await engine_for(url).run("Q?", [(HERE / MOSAICS[0].file).read_bytes()])
-    finally:
-        proc.stop()
+    sim = await sim_app(turns)
+    result = await engine_for(sim).run("Q?", [(HERE / MOSAICS[0].file).read_bytes()])
     assert result.status == "completed"
     regions = result.messages[3]["content"][-1]["text"]
     assert regions.startswith(
@@ -234,38 +189,35 @@ async def test_hostile_arguments_become_failed_boxes_and_queries(
     assert result.tool_invocations == 1 + 2  # searched: one region, two queries
 
 
-async def test_no_tool_round_on_the_last_turn(engine_for: Any, tmp_path: Path) -> None:
-    proc, url = script_sim(tmp_path, [SEARCH_HUBBLE] * 3, "Q?")
-    try:
-        result = await engine_for(url).run("Q?", [], RunOptions(max_turns=3, max_tool_calls=8))
-    finally:
-        proc.stop()
+async def test_no_tool_round_on_the_last_turn(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    sim = await sim_app([SEARCH_HUBBLE] * 3)
+    result = await engine_for(sim).run("Q?", [], RunOptions(max_turns=3, max_tool_calls=8))
     assert result.status == "budget_exhausted" and result.tool_rounds == 2
     last_observation = result.messages[-2]["content"][-1]["text"]
     assert "您不能再调用工具了" in last_observation
 
 
-async def test_a_full_context_asks_for_the_answer(engine_for: Any, tmp_path: Path) -> None:
-    proc, url = script_sim(
-        tmp_path, [SEARCH_HUBBLE, "<reason>r</reason><answer>now</answer>"], "Q?"
-    )
+async def test_a_full_context_asks_for_the_answer(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    sim = await sim_app([SEARCH_HUBBLE, "<reason>r</reason><answer>now</answer>"])
     options = RunOptions(max_context_tokens=1024 + 4096, max_tokens_per_turn=1024)
-    try:
-        result = await engine_for(url).run("Q?", [], options)
-    finally:
-        proc.stop()
+    result = await engine_for(sim).run("Q?", [], options)
     assert result.status == "completed" and result.tool_rounds == 1
     first = result.trajectory[0].observation
     assert first is not None and "您不能再调用工具了" in first  # told to answer at once
 
 
 async def test_a_region_whose_search_fails_is_said_and_the_others_are_searched(
-    engine_for: Any,
-    tmp_path: Path,
-    start_adapter: Any,
+    engine_for: EngineFactory,
+    sim_app: SimFactory,
+    start_adapter: AdapterFactory,
     serpapi_env: dict[str, str],
     fake_serpapi: str,
 ) -> None:
+    """The adapter is a process: the fake SerpAPI fetches each crop from its public URL."""
     turns = [
         '<reason>r</reason><tool_call>{"name": "image_search", "arguments": {"image_id": '
         '"img_0", "area": [[0, 0, 0.5, 1], [0.5, 0, 1, 1]]}}</tool_call>',
@@ -274,13 +226,8 @@ async def test_a_region_whose_search_fails_is_said_and_the_others_are_searched(
     _, adapter_url = start_adapter(**serpapi_env, SERPAPI_MAX_RETRIES=0)
     # The next upstream request fails: one of the two regions, whichever goes first.
     httpx.post(f"{fake_serpapi}/_control/config", json={"fail_next": 1}).raise_for_status()
-    proc, url = script_sim(tmp_path, turns, "Q?")
-    try:
-        result = await engine_for(url, search_url=adapter_url).run(
-            "Q?", [(HERE / MOSAICS[0].file).read_bytes()]
-        )
-    finally:
-        proc.stop()
+    sim = await sim_app(turns)
+    result = await engine_for(sim, adapter_url).run("Q?", [(HERE / MOSAICS[0].file).read_bytes()])
     assert result.status == "completed" and result.tool_invocations == 2
     searches = result.trajectory[0].tools[0].searches
     failed = [s for s in searches if s.error is not None]

@@ -1,5 +1,6 @@
 """Durable runs: real worker processes on a real Redis, with the search adapter on the demo
-corpus and policy-sim, driven through `hypereyes_orchestrator.client`."""
+corpus and policy-sim (processes too: `adapter` and `heuristic_sim` from `tests/conftest.py`),
+driven through `hypereyes_orchestrator.client`."""
 
 import asyncio
 import base64
@@ -7,7 +8,7 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
@@ -19,11 +20,19 @@ from demo.mosaics import HERE, MOSAICS
 from hypereyes.images import content_hash
 from hypereyes.imagestore import ImageStore
 from hypereyes.supervisor import Process
-from hypereyes_orchestrator.api import RunEvent
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
+from hypereyes_orchestrator.events import (
+    RunError,
+    RunEvent,
+    RunFinished,
+    RunStarted,
+    ToolFinished,
+    ToolStarted,
+    TurnStarted,
+)
 from hypereyes_orchestrator.export import export_run
 from hypereyes_orchestrator.store import run_key
-from tests.procs import start_policy_sim, start_search_adapter, start_worker
+from tests.procs import Processes, start_policy_sim, start_worker
 from tests.waits import eventually
 
 MOSAIC = MOSAICS[0]  # two people: two regions
@@ -40,13 +49,6 @@ TURNS = [
 
 
 @pytest.fixture(scope="module")
-def adapter(redis_url: str) -> Iterator[str]:
-    proc, url = start_search_adapter({"REDIS_URL": redis_url})
-    yield url
-    proc.stop()
-
-
-@pytest.fixture(scope="module")
 def slow_script_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """Four scripted turns, each taking at least 0.4 s: time to act mid-run."""
     script = tmp_path_factory.mktemp("script") / "script.jsonl"
@@ -57,21 +59,15 @@ def slow_script_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     proc.stop()
 
 
-@pytest.fixture(scope="module")
-def heuristic_sim() -> Iterator[str]:
-    proc, url = start_policy_sim({})
-    yield f"{url}/v1"
-    proc.stop()
-
-
 CLI = [sys.executable, "-m", "hypereyes_orchestrator.cli"]
 WorkerFactory = Callable[..., tuple[Process, str]]
 
 
 @pytest.fixture
-def workers(redis_sync: redis.Redis, redis_url: str, adapter: str) -> Iterator[WorkerFactory]:
+def workers(
+    redis_sync: redis.Redis, redis_url: str, adapter: str, processes: Processes
+) -> WorkerFactory:
     """Start workers (`workers(policy_url, **env)`); all stopped after the test."""
-    started: list[Process] = []
 
     def start(policy_url: str, **env: str | float) -> tuple[Process, str]:
         settings = {
@@ -83,20 +79,9 @@ def workers(redis_sync: redis.Redis, redis_url: str, adapter: str) -> Iterator[W
             "ORCH_VISIBILITY_TIMEOUT_S": "2",
             **{k: str(v) for k, v in env.items()},
         }
-        proc, url = start_worker(settings)
-        started.append(proc)
-        return proc, url
+        return processes.keep(start_worker(settings))
 
-    yield start
-    for proc in started:
-        proc.stop()
-
-
-@pytest.fixture
-async def redis_async(redis_sync: redis.Redis, redis_url: str) -> AsyncIterator[Redis]:
-    connection = Redis.from_url(redis_url)
-    yield connection
-    await connection.aclose()
+    return start
 
 
 @pytest.fixture
@@ -113,6 +98,17 @@ async def turns_done(client: OrchestratorClient, run_id: str, n: int) -> None:
         return (await client.get(run_id)).turns >= n
 
     await eventually(done, timeout_s=30, what=f"{n} turns checkpointed")
+
+
+async def turn_started(
+    client: OrchestratorClient, run_id: str, turn: int, timeout_s: float = 30
+) -> None:
+    """Follow the run's events until its turn `turn` has started (the policy is asked)."""
+    async with asyncio.timeout(timeout_s):
+        async for event in client.events(run_id):
+            if isinstance(event.data, TurnStarted) and event.data.turn == turn:
+                return
+    raise AssertionError(f"{run_id} finished before its turn {turn} started")
 
 
 def run_cli(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
@@ -150,10 +146,15 @@ async def test_a_run_goes_through_a_worker_and_its_events_tell_it(
         "answer",
         "run.finished",
     ]
-    assert events[0].data["attempt"] == 1
-    assert events[-1].data["status"] == "completed" and "trajectory" not in events[-1].data
-    regions = events[4].data["searches"]
-    assert [s["target"] for s in regions] == ["img_1", "img_2"]  # both at once, in turn 0
+    assert isinstance(events[0].data, RunStarted) and events[0].data.attempt == 1
+    finished = events[-1].data
+    assert isinstance(finished, RunFinished) and finished.status == "completed"
+    planned = events[3].data
+    assert isinstance(planned, ToolStarted) and planned.regions is not None
+    assert [r.image_id for r in planned.regions] == ["img_1", "img_2"]
+    searched = events[4].data
+    assert isinstance(searched, ToolFinished)
+    assert [s.target for s in searched.searches] == ["img_1", "img_2"]  # at once, in turn 0
     # A reader that reconnects with the last id it saw gets the rest, nothing twice.
     rest = await collect(client, run_id, after=events[5].id)
     assert [e.id for e in rest] == [e.id for e in events[6:]]
@@ -176,9 +177,9 @@ async def test_a_killed_workers_run_is_resumed_by_another_without_losing_a_turn(
     assert result.status == "completed" and result.answer == "Eileen Collins and Grace Hopper"
     assert [t.index for t in result.trajectory] == [0, 1, 2, 3]
     assert [t.raw for t in result.trajectory] == TURNS
-    started = [e.data for e in events if e.type == "run.started"]
-    assert [(s["attempt"], s["turn"]) for s in started] == [(1, 0), (2, 2)]
-    turns = [e.data["turn"] for e in events if e.type == "turn.started"]
+    started = [e.data for e in events if isinstance(e.data, RunStarted)]
+    assert [(s.attempt, s.turn) for s in started] == [(1, 0), (2, 2)]
+    turns = [e.data.turn for e in events if isinstance(e.data, TurnStarted)]
     assert turns in ([0, 1, 2, 2, 3], [0, 1, 2, 3])  # only the interrupted turn again
     assert (await client.get(run_id)).attempts == 2
     # The resumed conversation is the one an uninterrupted run has, byte for byte: crops
@@ -198,13 +199,19 @@ async def test_a_killed_workers_run_is_resumed_by_another_without_losing_a_turn(
 async def test_a_running_run_is_cancelled_mid_turn(
     client: OrchestratorClient, workers: WorkerFactory, slow_script_sim: str
 ) -> None:
-    workers(slow_script_sim)
+    # Cancellations are read every heartbeat: 0.05 s here, well within a 0.4 s turn.
+    workers(slow_script_sim, ORCH_HEARTBEAT_S=0.05)
     run_id = await client.submit(QUESTION, [image()])
-    await turns_done(client, run_id, 1)
-    assert (await client.cancel(run_id)).cancel_requested
+    await turn_started(client, run_id, 1)  # turn 0 is done; turn 1 waits on the policy
+    cancelling = await client.cancel(run_id)
+    assert cancelling.status == "running" and cancelling.cancel_requested
     result = await client.wait(run_id)
     assert result.status == "cancelled" and result.error == "cancelled by the client"
-    assert 1 <= len(result.trajectory) < len(TURNS)
+    # It had begun, and it stopped in turn 1's policy call, three turns short of its answer.
+    assert [t.raw for t in result.trajectory] == TURNS[:1]
+    events = await collect(client, run_id)
+    assert [e.type for e in events][-2:] == ["turn.started", "run.finished"]  # turn 1: no output
+    assert isinstance(events[-1].data, RunFinished) and events[-1].data.status == "cancelled"
     assert (await client.cancel(run_id)).status == "cancelled"  # a second cancel: no change
 
 
@@ -249,8 +256,8 @@ async def test_a_worker_that_shuts_down_hands_its_run_to_another_at_once(
     # Without the hand-back the run would wait out the 120 s visibility timeout.
     result = await asyncio.wait_for(client.wait(run_id), timeout=60)
     assert result.status == "completed" and [t.raw for t in result.trajectory] == TURNS
-    started = [e.data for e in await collect(client, run_id) if e.type == "run.started"]
-    assert len({s["worker"] for s in started}) == 2
+    started = [e.data for e in await collect(client, run_id) if isinstance(e.data, RunStarted)]
+    assert len({s.worker for s in started}) == 2
     assert (await client.get(run_id)).attempts == 1  # a hand-back is not a failed attempt
 
 
@@ -329,7 +336,7 @@ async def test_runs_that_cannot_run_fail_with_a_reason(
     )
     assert results[3].error == "the run's request or checkpoint can't be read"
     errors = [e for e in await collect(client, broken) if e.type == "error"]
-    assert len(errors) == 1 and errors[0].data["status"] == "failed"
+    assert [e.data.status for e in errors if isinstance(e.data, RunError)] == ["failed"]
 
 
 async def test_finished_runs_export_as_chat_format_jsonl(
