@@ -51,14 +51,9 @@ class KeyRing:
             digests.add(value)
         return cls(digests)
 
-    def identify(self, authorization: str | None) -> str | None:
-        """The key id of a valid `Bearer` credential, else None."""
-        if not authorization:
-            return None
-        scheme, _, token = authorization.partition(" ")
-        if scheme.lower() != "bearer" or not token.strip():
-            return None
-        candidate = digest(token.strip())
+    def identify(self, token: str) -> str | None:
+        """The key id of `token` (a `Bearer` credential) if it is a valid key, else None."""
+        candidate = digest(token)
         found = None
         for known in self._digests:  # every digest is compared: no early exit to time
             if hmac.compare_digest(candidate, known):

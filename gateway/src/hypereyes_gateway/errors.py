@@ -6,12 +6,16 @@
 the services' common ones (`hypereyes.errors`).
 """
 
+from collections.abc import Sequence
+from typing import Any
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 
 from hypereyes import errors as common
+from hypereyes.openai_chat import OpenAIError, OpenAIErrorResponse
 from hypereyes_gateway import metrics
 
 OPENAI_PATHS = ("/v1/chat/", "/v1/models")
@@ -51,16 +55,11 @@ class ApiError(Exception):
 
 
 def respond(request: Request, error: ApiError) -> JSONResponse:
-    if not request.url.path.startswith(OPENAI_PATHS):
-        return common.error_response(
-            error.status, error.message, param=error.param, headers=error.headers
-        )
-    status = 400 if error.status == 422 else error.status  # OpenAI says 400 for bad input
-    return JSONResponse(
-        body_for(request.url.path, status, error.message, error.param),
-        status,
-        headers=error.headers,
-    )
+    path = request.url.path
+    # OpenAI says 400 for bad input.
+    status = 400 if error.status == 422 and path.startswith(OPENAI_PATHS) else error.status
+    body = body_for(path, status, error.message, error.param)
+    return JSONResponse(body, status, headers=error.headers)
 
 
 def body_for(path: str, status: int, message: str, param: str | None = None) -> dict[str, object]:
@@ -69,7 +68,19 @@ def body_for(path: str, status: int, message: str, param: str | None = None) -> 
         detail = common.ErrorDetail(type=common.error_type(status), message=message, param=param)
         return common.ErrorResponse(error=detail).model_dump(exclude_none=True)
     kind, code = _OPENAI_TYPES.get(status, ("server_error", None))
-    return {"error": {"message": message, "type": kind, "param": param, "code": code}}
+    error = OpenAIError(message=message, type=kind, param=param, code=code)
+    return OpenAIErrorResponse(error=error).model_dump()
+
+
+def validation_message(errors: Sequence[Any]) -> tuple[str, str | None]:
+    """The message and parameter of a request's first problem. A validator that refuses a
+    parameter by name (the chat request's unsupported ones) puts it in the error's
+    context as `param`, and its message says the rest."""
+    first = errors[0]
+    param = (first.get("ctx") or {}).get("param")
+    if isinstance(param, str):
+        return str(first["msg"]), param
+    return common.validation_message(errors)
 
 
 def install(app: FastAPI) -> None:
@@ -83,10 +94,9 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        message, param = common.validation_message(exc.errors())
-        status = 400 if request.url.path.startswith(OPENAI_PATHS) else 422
+        message, param = validation_message(exc.errors())
         metrics.REJECTED.labels("invalid").inc()
-        return respond(request, ApiError(status, message, param=param))
+        return respond(request, ApiError(422, message, param=param))
 
     @app.exception_handler(HTTPException)
     async def _http(request: Request, exc: HTTPException) -> JSONResponse:

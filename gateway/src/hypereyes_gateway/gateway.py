@@ -23,11 +23,15 @@ from hypereyes_gateway.inputs import Inputs
 from hypereyes_gateway.limits import Decision, Limits
 from hypereyes_gateway.sessions import Session, Sessions
 from hypereyes_gateway.settings import GatewaySettings
-from hypereyes_orchestrator.api import RunEvent, RunInfo, RunOptions
+from hypereyes_orchestrator.api import RunInfo, RunOptions
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
+from hypereyes_orchestrator.events import RunEvent
 
 ImageSource = ImageInput | tuple[str, bytes]
 """A JSON image, or an uploaded file's (name, bytes)."""
+QUEUE_GRACE_S = 120
+"""A run's deadline starts when a worker takes it: who waits for its end allows this much
+more, for its time in the queue."""
 
 
 @dataclass

@@ -1,0 +1,47 @@
+"""A chat's messages as a run's question: the last user message is the question (its text
+parts) with the images of every user message (`image_url` parts: data URLs, or http(s)
+URLs the gateway fetches); earlier user and assistant messages become its context
+(`hypereyes.protocol.prompts.follow_up`). System and developer messages are not passed
+on: the policy's system prompt is the one it was trained with."""
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from hypereyes_gateway.api import ImageInput
+from hypereyes_gateway.errors import ApiError
+from hypereyes_gateway.openai.protocol import RequestMessage
+
+MAX_URL_CHARS = 2048
+
+
+@dataclass(frozen=True)
+class Conversation:
+    question: str
+    images: list[ImageInput]
+    history: list[tuple[str, str]]
+    """The earlier exchanges: (what the user asked, what the assistant answered)."""
+
+
+def conversation(messages: Sequence[RequestMessage]) -> Conversation:
+    turns = [m for m in messages if m.role in ("user", "assistant")]
+    if not turns or turns[-1].role != "user":
+        raise ApiError(400, "the last message must be the user's question", param="messages")
+    images = [_image(url) for m in turns if m.role == "user" for url in m.image_urls()]
+    history: list[tuple[str, str]] = []
+    asked: list[str] = []
+    for message in turns[:-1]:
+        if message.role == "user":
+            asked.append(message.text("\n"))
+        elif asked:
+            history.append(("\n".join(asked), message.text("\n")))
+            asked = []
+    question = "\n".join([*asked, turns[-1].text("\n")])
+    return Conversation(question, images, history)
+
+
+def _image(url: str) -> ImageInput:
+    if url.startswith("data:"):
+        return ImageInput(data=url)
+    if len(url) > MAX_URL_CHARS:
+        raise ApiError(400, f"an image URL is over {MAX_URL_CHARS} characters", param="messages")
+    return ImageInput(url=url)

@@ -1,0 +1,119 @@
+"""`POST /v1/chat/completions` and `GET /v1/models`, as the `openai` SDK speaks them: the
+agent's answer to the last user message (`conversation`), its search steps as
+`reasoning_content` (`completion`)."""
+
+import asyncio
+from collections.abc import AsyncIterator
+
+from fastapi import APIRouter, Depends
+from fastapi.sse import EventSourceResponse
+
+from hypereyes.openai_chat import Delta, ModelCard, ModelList, OpenAIError, OpenAIErrorResponse
+from hypereyes_gateway import sse, steps
+from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId, api_key
+from hypereyes_gateway.errors import ApiError
+from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
+from hypereyes_gateway.openai.completion import RunCompletion, finished
+from hypereyes_gateway.openai.conversation import conversation
+from hypereyes_gateway.openai.protocol import ChatRequest, Chunk, Completion
+from hypereyes_gateway.openapi import event_stream, openai_errors
+from hypereyes_orchestrator.api import RunInfo, RunOptions
+
+# A body without a Content-Type is read as JSON, as it always was here (the SDK sends one).
+router = APIRouter(prefix="/v1", tags=["OpenAI"], strict_content_type=False)
+
+
+@router.get("/models", responses=openai_errors(401), dependencies=[Depends(api_key)])
+async def models(app: AppParts) -> ModelList:
+    """The one model served: the HyperEyes agent."""
+    model = app.settings.GATEWAY_MODEL
+    return ModelList(data=[ModelCard(id=model, created=app.started, owned_by="hypereyes")])
+
+
+@router.post(
+    "/chat/completions",
+    response_model=Completion,
+    responses={
+        **event_stream("With `stream`: `chat.completion.chunk` events, then `[DONE]`."),
+        **openai_errors(400, 401, 404, 413, 429, 502, 503, 504),
+    },
+)
+async def completions(
+    body: ChatRequest, app: AppParts, gateway: GatewayDep, key_id: KeyId
+) -> Completion | EventSourceResponse:
+    """An OpenAI-compatible chat completion: the agent's answer to the last user
+    message, its search steps as `reasoning_content`."""
+    model = app.settings.GATEWAY_MODEL
+    if body.model != model:
+        raise ApiError(404, f"the model `{body.model}` does not exist; this server has `{model}`")
+    chat = conversation(body.messages)
+    options = RunOptions(
+        temperature=body.temperature if body.temperature is not None else 0.0,
+        top_p=body.top_p if body.top_p is not None else 1.0,
+        seed=body.seed,
+    )
+    run_id = await gateway.submit(
+        key_id,
+        Ask(
+            question=chat.question,
+            images=chat.images,
+            options=options,
+            history=chat.history,
+            api="chat",
+            question_param="messages",
+            image_param="image_url",
+            keep_session=False,
+        ),
+    )
+    completion = RunCompletion(run_id, model, body.token_limit)
+    if body.stream:
+        usage = bool(body.stream_options and body.stream_options.include_usage)
+        return EventSourceResponse(_stream(gateway, key_id, completion, usage))
+    try:
+        async with asyncio.timeout(options.timeout_s + QUEUE_GRACE_S):
+            info, reasoning = await _collect(gateway, key_id, run_id)
+    except TimeoutError:
+        raise ApiError(504, f"the run has not finished (run {run_id})") from None
+    return completion.response(finished(info), reasoning)
+
+
+async def _collect(gateway: Gateway, key_id: str, run_id: str) -> tuple[RunInfo, str]:
+    reasoning = []
+    async for event in gateway.events(key_id, run_id):
+        text = steps.describe(event)
+        if text:
+            reasoning.append(text)
+    await gateway.release(key_id, run_id)
+    return await gateway.info(key_id, run_id), "".join(reasoning)
+
+
+async def _stream(
+    gateway: Gateway, key_id: str, completion: RunCompletion, usage: bool
+) -> AsyncIterator[bytes]:
+    yield _frame(completion.chunk(Delta(role="assistant", content="")))
+    run_id = completion.run_id
+    async for event in sse.with_keepalive(gateway.events(key_id, run_id)):
+        if isinstance(event, bytes):
+            yield event
+            continue
+        text = steps.describe(event)
+        if text:
+            yield _frame(completion.chunk(Delta(reasoning_content=text)))
+    await gateway.release(key_id, run_id)
+    try:
+        result = finished(await gateway.info(key_id, run_id))
+    except ApiError as exc:  # the stream has begun: the error is its last event
+        error = OpenAIError(message=exc.message, type="server_error")
+        yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
+        yield sse.done()
+        return
+    content, finish = completion.answer(result)
+    yield _frame(completion.chunk(Delta(content=content)))
+    yield _frame(completion.chunk(Delta(), finish))
+    if usage:
+        yield _frame(completion.usage_chunk(result))
+    yield sse.done()
+
+
+def _frame(data: Chunk | OpenAIErrorResponse, *, exclude_none: bool = False) -> bytes:
+    return sse.frame(None, data.model_dump(mode="json", exclude_none=exclude_none))

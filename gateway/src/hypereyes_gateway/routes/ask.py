@@ -1,0 +1,67 @@
+"""`POST /v1/ask`: a question about images; the answer, or the run's events as they come."""
+
+import asyncio
+
+from fastapi import APIRouter, Request, Response
+from fastapi.sse import EventSourceResponse
+
+from hypereyes_gateway import forms
+from hypereyes_gateway.api import AskOptions, AskResponse
+from hypereyes_gateway.deps import GatewayDep, KeyId
+from hypereyes_gateway.errors import ApiError
+from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
+from hypereyes_gateway.openapi import errors, event_stream
+from hypereyes_gateway.routes.runs import stream
+from hypereyes_orchestrator.api import RunInfo, RunOptions
+
+router = APIRouter(tags=["ask"])
+
+
+@router.post(
+    "/v1/ask",
+    response_model=AskResponse,
+    response_model_exclude_none=True,
+    responses={
+        **event_stream("With `options.stream` or `Accept: text/event-stream`: the run's events."),
+        **errors(400, 401, 404, 410, 413, 415, 422, 429, 503, 504),
+    },
+    openapi_extra=forms.ASK_BODY,
+)
+async def ask(
+    request: Request, response: Response, gateway: GatewayDep, key_id: KeyId
+) -> AskResponse | EventSourceResponse:
+    """Ask a question about images; the answer, or (`options.stream` or `Accept:
+    text/event-stream`) the run's events as Server-Sent Events."""
+    body, uploads = await forms.ask_body(request)
+    run_id = await gateway.submit(
+        key_id,
+        Ask(
+            question=body.question,
+            images=[*body.images, *uploads],
+            options=_run_options(body.options),
+            session_id=body.session_id,
+        ),
+    )
+    trajectory = body.options.include_trajectory
+    headers = {"Location": f"/v1/runs/{run_id}", "X-Run-Id": run_id}
+    if body.options.stream or "text/event-stream" in request.headers.get("accept", ""):
+        return EventSourceResponse(
+            stream(gateway, key_id, run_id, "0-0", trajectory, release=True), headers=headers
+        )
+    info = await _wait(gateway, key_id, run_id, body.options.timeout_s)
+    response.headers.update(headers)
+    return AskResponse.of(info, trajectory=trajectory)
+
+
+def _run_options(options: AskOptions) -> RunOptions:
+    return RunOptions(
+        **options.model_dump(include={"max_turns", "max_tool_calls", "temperature", "timeout_s"})
+    )
+
+
+async def _wait(gateway: Gateway, key_id: str, run_id: str, timeout_s: float) -> RunInfo:
+    try:
+        async with asyncio.timeout(timeout_s + QUEUE_GRACE_S):
+            return await gateway.finished(key_id, run_id)
+    except TimeoutError:
+        raise ApiError(504, f"the run has not finished; follow it at /v1/runs/{run_id}") from None

@@ -1,0 +1,85 @@
+"""`/v1/runs/{run_id}`: a run's state, its events as Server-Sent Events, cancelling it."""
+
+from collections.abc import AsyncIterator
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Header, Query, Response
+from fastapi.sse import EventSourceResponse
+
+from hypereyes_gateway import metrics, sse
+from hypereyes_gateway.api import AskResponse
+from hypereyes_gateway.deps import GatewayDep, KeyId
+from hypereyes_gateway.gateway import Gateway
+from hypereyes_gateway.openapi import errors, event_stream
+
+EVENT_ID = r"^\d{1,20}(-\d{1,20})?$"
+router = APIRouter(prefix="/v1/runs/{run_id}", tags=["runs"])
+
+
+@router.get(
+    "",
+    response_model=AskResponse,
+    response_model_exclude_none=True,
+    responses=errors(401, 404, 422),
+)
+async def run(
+    gateway: GatewayDep, key_id: KeyId, run_id: str, trajectory: bool = False
+) -> AskResponse:
+    """A run's state: queued, running, or finished with its answer."""
+    return AskResponse.of(await gateway.info(key_id, run_id), trajectory=trajectory)
+
+
+@router.get(
+    "/events",
+    # No media type of its own: the 200 is documented as the event stream alone.
+    response_class=Response,
+    responses={
+        **event_stream("The run's events, each `data:` a JSON object, until `run.finished`."),
+        **errors(401, 404, 422),
+    },
+)
+async def events(
+    gateway: GatewayDep,
+    key_id: KeyId,
+    run_id: str,
+    last_event_id: Annotated[str | None, Header(pattern=EVENT_ID)] = None,
+    after: Annotated[str | None, Query(pattern=EVENT_ID)] = None,
+) -> EventSourceResponse:
+    """The run's events as Server-Sent Events, from the start or after `Last-Event-ID`
+    (or `?after=`), until `run.finished`."""
+    await gateway.info(key_id, run_id)
+    start = last_event_id or after or "0-0"
+    return EventSourceResponse(stream(gateway, key_id, run_id, start, False, release=False))
+
+
+@router.post(
+    "/cancel",
+    response_model=AskResponse,
+    response_model_exclude_none=True,
+    responses=errors(401, 404, 422),
+)
+async def cancel(gateway: GatewayDep, key_id: KeyId, run_id: str) -> AskResponse:
+    """Cancel a run: a queued one ends now, a running one within about a second."""
+    return AskResponse.of(await gateway.cancel(key_id, run_id))
+
+
+async def stream(
+    gateway: Gateway, key_id: str, run_id: str, after: str, trajectory: bool, *, release: bool
+) -> AsyncIterator[bytes]:
+    """The run's events as SSE frames; `release`: free the key's run slot at the end (a
+    client that leaves early keeps it until the run ends and the next admission sees so)."""
+    metrics.STREAMS.inc()
+    try:
+        async for event in sse.with_keepalive(gateway.events(key_id, run_id, after)):
+            if isinstance(event, bytes):
+                yield event
+                continue
+            data: Any = event.data
+            if event.type == "run.finished":
+                if release:
+                    await gateway.release(key_id, run_id)
+                info = await gateway.info(key_id, run_id)
+                data = AskResponse.of(info, trajectory=trajectory).model_dump(exclude_none=True)
+            yield sse.frame(event.type, data, id=event.id)
+    finally:
+        metrics.STREAMS.dec()
