@@ -129,14 +129,14 @@ class PromptTokensDetails(BaseModel):
     """Prompt tokens served from the prefix cache (vLLM: `--enable-prompt-tokens-details`)."""
 
 
-class Usage(BaseModel):
+class CompletionUsage(BaseModel):
     prompt_tokens: int
     completion_tokens: int
     total_tokens: int
     prompt_tokens_details: PromptTokensDetails | None = omitted()
 
     @classmethod
-    def count(cls, prompt_tokens: int, completion_tokens: int) -> "Usage":
+    def count(cls, prompt_tokens: int, completion_tokens: int) -> "CompletionUsage":
         return cls(
             prompt_tokens=prompt_tokens,
             completion_tokens=completion_tokens,
@@ -177,7 +177,7 @@ class ChatCompletion(BaseModel):
     created: int = Field(default_factory=now)
     model: str
     choices: list[Choice]
-    usage: Usage
+    usage: CompletionUsage
 
 
 class Delta(BaseModel):
@@ -201,7 +201,9 @@ class ChatCompletionChunk(BaseModel):
     created: int
     model: str
     choices: list[ChunkChoice]
-    usage: Usage | None = omitted("In the last chunk, with `stream_options.include_usage`.")
+    usage: CompletionUsage | None = omitted(
+        "In the last chunk, with `stream_options.include_usage`."
+    )
 
 
 # Models and errors

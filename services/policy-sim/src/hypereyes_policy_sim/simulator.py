@@ -20,8 +20,8 @@ from hypereyes.openai_chat import (
     ChatCompletionChunk,
     Choice,
     ChunkChoice,
+    CompletionUsage,
     Delta,
-    Usage,
     VLLMChatRequest,
     completion_id,
 )
@@ -49,7 +49,7 @@ class SimError(Exception):
 class Plan:
     text: str
     finish: FinishReason
-    usage: Usage
+    usage: CompletionUsage
     wait_s: float
     """Before the first token (time to first token, plus an injected slowdown)."""
     itl_s: float
@@ -121,7 +121,7 @@ class Simulator:
         completion = text_tokens(text)
         delay = timing(settings, prompt, self._running + 1, self._rng)
         slow_s = settings.SIM_SLOW_MS / 1000 if self._draw(settings.SIM_SLOW_RATE, "slow") else 0
-        usage = Usage.count(prompt, completion)
+        usage = CompletionUsage.count(prompt, completion)
         return Plan(text, finish, usage, wait_s=delay.ttft_s + slow_s, itl_s=delay.itl_s)
 
     @contextlib.contextmanager
