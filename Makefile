@@ -37,7 +37,7 @@ prometheus:
 lint: env
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
-	.venv/bin/mypy gateway services tool-adapters tests demo
+	.venv/bin/mypy cli gateway services tool-adapters tests demo
 
 bench: env
 	PYTHONPATH=. .venv/bin/python tool-adapters/search/bench/bench_search.py

@@ -49,7 +49,11 @@ services:
     <<: *python-service
     build:
       context: .
-      dockerfile: gateway/Dockerfile
+      dockerfile: Dockerfile
+      args:
+        PACKAGE: hypereyes-gateway
+        MODULE: hypereyes_gateway
+        PORT: "8080"
     environment:
       REDIS_URL: redis://redis:6379/0
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4318
@@ -83,7 +87,11 @@ services:
     <<: *python-service
     build:
       context: .
-      dockerfile: services/orchestrator/Dockerfile
+      dockerfile: Dockerfile
+      args:
+        PACKAGE: hypereyes-orchestrator
+        MODULE: hypereyes_orchestrator
+        PORT: "8091"
     environment:
       REDIS_URL: redis://redis:6379/0
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4318
@@ -129,7 +137,12 @@ services:
     <<: *python-service
     build:
       context: .
-      dockerfile: tool-adapters/search/Dockerfile
+      dockerfile: Dockerfile
+      args:
+        PACKAGE: hypereyes-search
+        MODULE: hypereyes_search
+        PORT: "8090"
+        EXTRAS: server
     environment:
       REDIS_URL: redis://redis:6379/0
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4318
@@ -164,7 +177,12 @@ services:
     profiles: [sim]
     build:
       context: .
-      dockerfile: services/policy-sim/Dockerfile
+      dockerfile: Dockerfile
+      args:
+        PACKAGE: hypereyes-policy-sim
+        MODULE: hypereyes_policy_sim
+        PORT: "8000"
+        HEALTH: /health
     environment:
       LOG_LEVEL: ${LOG_LEVEL:-info}
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4318

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import httpx
 
-from hypereyes.supervisor import Process, free_port
+from hypereyes_cli.supervisor import Process, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 

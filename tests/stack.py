@@ -9,7 +9,7 @@ import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from hypereyes.supervisor import Process, free_port, redis_server
+from hypereyes_cli.supervisor import Process, free_port, redis_server
 from hypereyes_gateway.auth import digest
 from tests.procs import (
     ROOT,

@@ -12,9 +12,9 @@ from typing import Any
 
 import httpx
 
-from hypereyes.supervisor import free_port, port_is_free, wait_until
+from hypereyes_cli.supervisor import free_port, port_is_free, wait_until
 
-HYPEREYES = [sys.executable, "-m", "hypereyes.cli"]
+HYPEREYES = [sys.executable, "-m", "hypereyes_cli"]
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -20,7 +20,7 @@ import httpx
 import pytest
 
 from demo.mosaics import HERE, MOSAICS, Mosaic
-from hypereyes.supervisor import free_port
+from hypereyes_cli.supervisor import free_port
 from hypereyes_orchestrator.api import RunOptions
 from tests.conftest import AdapterFactory
 from tests.integration.conftest import EngineFactory, SimFactory

@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from hypereyes.supervisor import free_port
+from hypereyes_cli.supervisor import free_port
 from hypereyes_gateway.fetch import FetchError, ImageFetcher, Resolver, non_public_reason
 
 IMAGE = b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4

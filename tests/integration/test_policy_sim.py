@@ -15,7 +15,7 @@ from PIL import Image
 from demo.mosaics import grid
 from hypereyes.protocol import observations as obs
 from hypereyes.protocol.actions import parse_turn
-from hypereyes.supervisor import Process
+from hypereyes_cli.supervisor import Process
 from hypereyes_search.settings import DEMO_CORPUS_DIR
 from tests.procs import start_policy_sim
 

@@ -19,7 +19,7 @@ import yaml
 from prometheus_client.metrics import MetricWrapperBase
 
 from demo.mosaics import HERE, MOSAICS
-from hypereyes.supervisor import Process, free_port
+from hypereyes_cli.supervisor import Process, free_port
 from tests.procs import ROOT
 from tests.stack import stack
 from tests.waits import eventually

@@ -2,13 +2,13 @@
 
 import pytest
 
-from hypereyes import supervisor
+from hypereyes_cli import supervisor
 
 
 def test_without_a_system_redis_the_embedded_valkey_server_is_used(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setattr("hypereyes.supervisor.shutil.which", lambda _: None)
+    monkeypatch.setattr("hypereyes_cli.supervisor.shutil.which", lambda _: None)
     binary = supervisor.redis_server_binary()
     assert "valkey" in binary
     with supervisor.redis_server() as url:

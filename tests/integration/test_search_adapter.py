@@ -11,7 +11,7 @@ import redis
 from PIL import Image
 
 from hypereyes.images import content_hash, search_thumbnail
-from hypereyes.supervisor import wait_until
+from hypereyes_cli.supervisor import wait_until
 from hypereyes_search.api import Entry
 from hypereyes_search.client import SearchClient, SearchClientError, image_bytes, image_ref, text
 from hypereyes_search.limiter import DEFAULT_KEY as LEASES_KEY
@@ -396,7 +396,7 @@ async def test_an_unreadable_cached_value_is_a_miss_not_an_error(
 
 
 def test_a_lost_redis_is_a_503_for_the_batch(fake_serpapi: str) -> None:
-    from hypereyes.supervisor import redis_server
+    from hypereyes_cli.supervisor import redis_server
     from tests.procs import start_search_adapter
 
     with redis_server() as private:

@@ -13,7 +13,7 @@ import pytest
 from opentelemetry.proto.collector.trace.v1.trace_service_pb2 import ExportTraceServiceRequest
 
 from demo.mosaics import HERE, MOSAICS
-from hypereyes.supervisor import free_port, wait_until
+from hypereyes_cli.supervisor import free_port, wait_until
 from tests.conftest import FAKE_SERPAPI_KEY
 from tests.procs import start_fake_serpapi
 from tests.stack import Stack, stack

@@ -19,7 +19,7 @@ from redis.asyncio import Redis
 from demo.mosaics import HERE, MOSAICS
 from hypereyes.images import content_hash
 from hypereyes.imagestore import ImageStore
-from hypereyes.supervisor import Process
+from hypereyes_cli.supervisor import Process
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.events import (
     RunError,

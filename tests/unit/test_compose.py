@@ -35,28 +35,24 @@ COLLECTOR_FILE = ROOT / "deploy" / "otel" / "collector.yaml"
 
 @dataclass(frozen=True)
 class Ours:
-    """One of our services: its Dockerfile, settings class, app module and health route."""
+    """One of our services: its package, settings class, app module and health route."""
 
-    dockerfile: str
+    package: str
     settings: type[BaseSettings]
     app_module: str
     health_path: str
 
 
 OURS = {
-    "gateway": Ours("gateway/Dockerfile", GatewaySettings, "hypereyes_gateway.app", "/readyz"),
+    "gateway": Ours("hypereyes-gateway", GatewaySettings, "hypereyes_gateway.app", "/readyz"),
     "orchestrator": Ours(
-        "services/orchestrator/Dockerfile",
+        "hypereyes-orchestrator",
         OrchestratorSettings,
         "hypereyes_orchestrator.app",
         "/readyz",
     ),
-    "search-adapter": Ours(
-        "tool-adapters/search/Dockerfile", SearchSettings, "hypereyes_search.app", "/readyz"
-    ),
-    "policy-sim": Ours(
-        "services/policy-sim/Dockerfile", SimSettings, "hypereyes_policy_sim.app", "/health"
-    ),
+    "search-adapter": Ours("hypereyes-search", SearchSettings, "hypereyes_search.app", "/readyz"),
+    "policy-sim": Ours("hypereyes-policy-sim", SimSettings, "hypereyes_policy_sim.app", "/health"),
 }
 # What the images we don't build listen on inside the network.
 THEIR_PORTS = {"redis": {6379}, "otel-collector": {4317, 4318}, "jaeger": {4317, 4318, 16686}}
@@ -240,7 +236,7 @@ def test_every_service_has_a_pinned_image_or_builds_from_its_dockerfile() -> Non
             assert service["build"]["context"] == ".", name
             dockerfile = service["build"]["dockerfile"]
             assert (ROOT / dockerfile).is_file(), f"{name}: {dockerfile} is missing"
-            assert dockerfile == OURS[name].dockerfile
+            assert service["build"]["args"]["PACKAGE"] == OURS[name].package
         else:
             match = IMAGE_TAG.match(service["image"])
             assert match is not None, f"{name}: pin {service['image']} to a version tag"
@@ -438,6 +434,11 @@ def test_every_service_restarts_has_limits_and_ours_have_health_checks() -> None
         url = f"http://127.0.0.1:{_default_port(ours.settings)}{ours.health_path}"
         assert f"'{url}'" in test[3], name
         assert _serves(ours.app_module, ours.health_path), f"{name} serves no {ours.health_path}"
+        # The image's own HEALTHCHECK (the Dockerfile's HEALTH, /healthz unless set).
+        args = _services()[name]["build"]["args"]
+        assert int(args["PORT"]) == _default_port(ours.settings), name
+        liveness = args.get("HEALTH", "/healthz")
+        assert _serves(ours.app_module, liveness), f"{name} serves no {liveness}"
     orchestrator = _services()["orchestrator"]
     assert orchestrator["deploy"]["replicas"] == 2
     assert "ports" not in orchestrator, "two replicas cannot publish one host port"

@@ -18,7 +18,7 @@ import pytest
 
 from demo.mosaics import HERE, MOSAICS
 from hypereyes.protocol.observations import PROFILES
-from hypereyes.supervisor import Process, free_port, wait_until
+from hypereyes_cli.supervisor import Process, free_port, wait_until
 from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.engine import Engine
 from hypereyes_orchestrator.policy import PolicyClient

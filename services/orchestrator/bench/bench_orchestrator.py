@@ -41,7 +41,7 @@ from PIL import Image, ImageDraw
 from redis.asyncio import Redis
 
 from hypereyes.images import encode_jpeg
-from hypereyes.supervisor import Process, cpu_seconds, redis_server
+from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.client import OrchestratorClient
 from tests.procs import start_fake_serpapi, start_policy_sim, start_search_adapter, start_worker

@@ -25,7 +25,7 @@ import time
 import aiohttp
 import httpx
 
-from hypereyes.supervisor import Process, cpu_seconds, redis_server
+from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
 from hypereyes_search.api import SearchRequest
 from hypereyes_search.client import SearchClient, text
 from tests.procs import start_fake_serpapi, start_search_adapter

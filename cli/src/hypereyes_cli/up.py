@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 
-from hypereyes.supervisor import (
+from hypereyes_cli.supervisor import (
     Process,
     port_is_free,
     redis_reachable,

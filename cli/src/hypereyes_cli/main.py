@@ -5,8 +5,8 @@ import os
 import sys
 from pathlib import Path
 
-from hypereyes.ask import AskError, api_key, ask
-from hypereyes.up import Ports, up
+from hypereyes_cli.ask import AskError, api_key, ask
+from hypereyes_cli.up import Ports, up
 
 
 def main(argv: list[str] | None = None) -> None:

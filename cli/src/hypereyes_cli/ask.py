@@ -9,13 +9,22 @@ key `hypereyes up` made.
 import json
 import os
 import sys
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
 import httpx
+from pydantic import ValidationError
 
-from hypereyes.protocol.actions import parse_turn
-from hypereyes.up import DEV_KEY_FILE
+from hypereyes_cli.up import DEV_KEY_FILE
+from hypereyes_orchestrator.events import (
+    EVENT,
+    Event,
+    ModelOutput,
+    RunError,
+    ToolFinished,
+    ToolStarted,
+)
 
 
 class AskError(Exception):
@@ -60,11 +69,11 @@ def ask(
             if response.status_code != 200:
                 response.read()
                 raise AskError(_error(response))
-            for kind, data in _events(response.iter_lines()):
+            for kind, data in _frames(response.iter_lines()):
                 if kind == "run.finished":
-                    final = data
+                    final = json.loads(data)
                 elif not as_json:
-                    _show(kind, data, out)
+                    _show(_event(data), out)
     except httpx.HTTPError as exc:
         raise AskError(f"the gateway at {url} can't be reached ({type(exc).__name__})") from None
     if as_json:
@@ -89,35 +98,51 @@ def _error(response: httpx.Response) -> str:
     return f"the gateway refused ({response.status_code}): {message}"
 
 
-def _events(lines: Any) -> Any:
+def _frames(lines: Iterable[str]) -> Iterator[tuple[str, str]]:
+    """Server-Sent Events as (event, data) pairs; keep-alive comments skipped."""
     kind, data = None, None
     for line in lines:
         if line.startswith("event: "):
             kind = line[7:]
         elif line.startswith("data: "):
-            data = json.loads(line[6:])
+            data = line[6:]
         elif not line and kind and data is not None:
             yield kind, data
             kind, data = None, None
 
 
-def _show(kind: str, data: dict[str, Any], out: TextIO) -> None:
-    if kind == "model.output":
-        turn = parse_turn(str(data.get("text", "")))
-        print(f"\n[turn {data.get('turn', 0) + 1}] {(turn.reason or '').strip()}", file=out)
-        for call in turn.tool_calls:
-            print(f"  → {call.name} {json.dumps(call.arguments, ensure_ascii=False)}", file=out)
-    elif kind == "tool.finished":
-        for search in data.get("searches", []):
-            found = (
-                f"failed: {search['error']}"
-                if search.get("error")
-                else f"{search['items']} results"
-            )
-            print(f"    {search['target']}: {found}", file=out)
-    elif kind == "error":
-        print(f"error: {data.get('message')}", file=out)
+def _event(data: str) -> Event | None:
+    try:
+        return EVENT.validate_json(data)
+    except ValidationError:
+        return None  # a newer gateway's event: nothing to show for it
+
+
+def _show(event: Event | None, out: TextIO) -> None:
+    match event:
+        case ModelOutput(turn=turn, reason=reason):
+            print(f"\n[turn {turn + 1}] {(reason or '').strip()}", file=out)
+        case ToolStarted(name=name, image_id=image_id, regions=regions, queries=queries):
+            if regions is not None:
+                boxes = ", ".join(f"{r.image_id} {_box(r.box)}" for r in regions)
+                print(f"  → {name} {image_id}: {boxes}", file=out)
+            elif queries is not None:
+                print(f"  → {name}: {'; '.join(queries)}", file=out)
+            else:
+                print(f"  → {name} {image_id or ''}".rstrip(), file=out)
+        case ToolFinished(searches=searches):
+            for search in searches:
+                found = (
+                    f"failed: {search.error}" if search.error else f"{len(search.results)} results"
+                )
+                print(f"    {search.target}: {found}", file=out)
+        case RunError(message=message):
+            print(f"error: {message}", file=out)
     out.flush()
+
+
+def _box(box: list[float] | None) -> str:
+    return "[" + ", ".join(f"{v:g}" for v in box) + "]" if box else "(unreadable box)"
 
 
 def _summary(final: dict[str, Any], out: TextIO) -> None:

@@ -1,0 +1,3 @@
+from hypereyes_cli.main import main
+
+main()
