@@ -6,7 +6,7 @@ UV := $(shell command -v uv 2>/dev/null || echo .tools/bin/uv)
 export UV_PYTHON_DOWNLOADS := never
 PYTEST_ARGS ?=
 
-.PHONY: up test test-vllm lint bench env prometheus
+.PHONY: up test test-vllm coverage lint bench env prometheus
 
 $(UV):
 	$(PYTHON) -m venv .tools
@@ -20,6 +20,12 @@ up: env
 
 test: lint prometheus
 	.venv/bin/python -m pytest $(PYTEST_ARGS)
+
+# The suite under coverage.py, the services' child processes included; the report per file.
+coverage: env prometheus
+	rm -rf .coverage-data && mkdir -p .coverage-data
+	.venv/bin/coverage run -m pytest $(PYTEST_ARGS); status=$$?; \
+	  .venv/bin/coverage combine -q && .venv/bin/coverage report $(COVERAGE_ARGS); exit $$status
 
 # The real-vLLM tier: vLLM (CPU build) in its own environment outside the repo, a tiny
 # Qwen3-VL checkpoint built locally; see tests/vllm/NOTES.md.

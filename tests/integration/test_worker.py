@@ -22,6 +22,7 @@ from hypereyes.imagestore import ImageStore
 from hypereyes_cli.supervisor import Process
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.events import (
+    EVENT,
     RunError,
     RunEvent,
     RunFinished,
@@ -31,7 +32,7 @@ from hypereyes_orchestrator.events import (
     TurnStarted,
 )
 from hypereyes_orchestrator.export import export_run
-from hypereyes_orchestrator.store import run_key
+from hypereyes_orchestrator.store import events_key, run_key
 from tests.procs import Processes, start_policy_sim, start_worker
 from tests.waits import eventually
 
@@ -122,11 +123,20 @@ def image() -> bytes:
 
 
 async def test_a_run_goes_through_a_worker_and_its_events_tell_it(
-    client: OrchestratorClient, workers: WorkerFactory, heuristic_sim: str
+    client: OrchestratorClient, redis_async: Redis, workers: WorkerFactory, heuristic_sim: str
 ) -> None:
     _, worker_url = workers(heuristic_sim)
     run_id = await client.submit(MOSAIC.question, [image()], metadata={"key": "k1"})
     events = await collect(client, run_id)
+    # Every entry of the stream, as stored, is one of the event models (the client skips
+    # what it can't read, so this is checked on the raw stream).
+    stored: list[tuple[bytes, dict[bytes, bytes]]] = await redis_async.xrange(  # type: ignore[assignment]
+        events_key(run_id)
+    )
+    assert [EVENT.validate_json(fields[b"data"]) for _, fields in stored] == [
+        e.data for e in events
+    ]
+    assert [fields[b"type"].decode() for _, fields in stored] == [e.type for e in events]
     result = await client.wait(run_id)
     info = await client.get(run_id)
     assert info.status == result.status == "completed" and result.answer

@@ -8,15 +8,20 @@ from collections.abc import AsyncIterator
 from typing import Any, TypeVar
 
 from fastapi.sse import KEEPALIVE_COMMENT, format_sse_event
+from pydantic import BaseModel
 
 T = TypeVar("T")
 KEEPALIVE_S = 15.0
 
 
-def frame(event: str | None, data: Any, *, id: str | None = None) -> bytes:
-    return format_sse_event(
-        data_str=json.dumps(data, ensure_ascii=False, separators=(",", ":")), event=event, id=id
+def frame(event: str | None, data: BaseModel | dict[str, Any], *, id: str | None = None) -> bytes:
+    """One event: `data` as JSON (a model as its JSON, None fields kept)."""
+    text = (
+        data.model_dump_json()
+        if isinstance(data, BaseModel)
+        else json.dumps(data, ensure_ascii=False, separators=(",", ":"))
     )
+    return format_sse_event(data_str=text, event=event, id=id)
 
 
 def done() -> bytes:

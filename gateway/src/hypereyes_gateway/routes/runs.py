@@ -1,7 +1,7 @@
 """`/v1/runs/{run_id}`: a run's state, its events as Server-Sent Events, cancelling it."""
 
 from collections.abc import AsyncIterator
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response
 from fastapi.sse import EventSourceResponse
@@ -11,6 +11,7 @@ from hypereyes_gateway.api import AskResponse
 from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openapi import errors, event_stream
+from hypereyes_orchestrator.events import RunFinished
 
 EVENT_ID = r"^\d{1,20}(-\d{1,20})?$"
 router = APIRouter(prefix="/v1/runs/{run_id}", tags=["runs"])
@@ -74,12 +75,14 @@ async def stream(
             if isinstance(event, bytes):
                 yield event
                 continue
-            data: Any = event.data
-            if event.type == "run.finished":
-                if release:
-                    await gateway.release(key_id, run_id)
-                info = await gateway.info(key_id, run_id)
-                data = AskResponse.of(info, trajectory=trajectory).model_dump(exclude_none=True)
-            yield sse.frame(event.type, data, id=event.id)
+            if not isinstance(event.data, RunFinished):
+                yield sse.frame(event.type, event.data, id=event.id)
+                continue
+            # The last event: the run as /v1/runs/{id} answers it (with its id and session).
+            if release:
+                await gateway.release(key_id, run_id)
+            info = await gateway.info(key_id, run_id)
+            finished = AskResponse.of(info, trajectory=trajectory).model_dump(exclude_none=True)
+            yield sse.frame(event.type, finished, id=event.id)
     finally:
         metrics.STREAMS.dec()

@@ -90,15 +90,16 @@ class Engine:
         images: Sequence[bytes],
         options: RunOptions | None = None,
         *,
+        hooks: RunHooks | None = None,
         cancel: asyncio.Event | None = None,
     ) -> RunResult:
-        """One run from the start, in this process."""
+        """One run from the start, in this process (`hooks` see its events)."""
         state = RunState(
             question=question,
             images=[content_hash(data) for data in images],
             options=options or RunOptions(),
         )
-        return await self.resume(state, images, cancel=cancel)
+        return await self.resume(state, images, hooks=hooks, cancel=cancel)
 
     async def resume(
         self,
