@@ -71,6 +71,7 @@ def test_event_type_names_every_model_once_in_order() -> None:
     members = get_args(get_args(events.Event)[0])
     assert tuple(_kind(m) for m in members) == get_args(events.EventType)
     assert sorted(type(e).__name__ for e in SAMPLES) == sorted(m.__name__ for m in members)
+    assert list(events.EVENT_MODELS.items()) == [(_kind(m), m) for m in members]
 
 
 @pytest.mark.parametrize("event", SAMPLES, ids=lambda e: e.type)

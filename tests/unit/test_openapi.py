@@ -4,14 +4,16 @@ table gets from a route is documented for that route, with the error body of its
 
 import re
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, get_args
 
 import pytest
 from openapi_spec_validator import validate
 
+from hypereyes_gateway.api import AskResponse
 from hypereyes_gateway.app import create_app
 from hypereyes_gateway.auth import digest
 from hypereyes_gateway.settings import GatewaySettings
+from hypereyes_orchestrator.events import EVENT_MODELS, EventType
 from tests.integration.test_gateway_bad_input import CASES, Req
 
 OPENAI_PATHS = ("/v1/chat/completions", "/v1/models")
@@ -92,3 +94,20 @@ def test_every_error_is_documented_with_its_paths_body(spec: dict[str, Any]) -> 
                     continue
                 schema = response["content"]["application/json"]["schema"]
                 assert schema == {"$ref": COMPONENTS + body}, (method, template, status)
+
+
+@pytest.mark.parametrize(
+    ("method", "path"), [("post", "/v1/ask"), ("get", "/v1/runs/{run_id}/events")]
+)
+def test_a_run_stream_documents_every_events_data(
+    spec: dict[str, Any], method: str, path: str
+) -> None:
+    media = spec["paths"][path][method]["responses"]["200"]["content"]["text/event-stream"]
+    documented = media["x-events"]
+    assert list(documented) == list(get_args(EventType))
+    for kind, model in EVENT_MODELS.items():
+        shown = AskResponse if kind == "run.finished" else model
+        assert set(documented[kind]["properties"]) == set(shown.model_fields), kind
+    assert "$ref" not in str(documented), "the events' schemas are inline"
+    regions = documented["tool.started"]["properties"]["regions"]
+    assert "image_id" in str(regions) and "box" in str(regions)

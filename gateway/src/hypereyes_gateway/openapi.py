@@ -8,6 +8,8 @@ from pydantic import BaseModel
 
 from hypereyes.errors import ErrorResponse
 from hypereyes.openai_chat import OpenAIErrorResponse
+from hypereyes_gateway.api import AskResponse
+from hypereyes_orchestrator.events import EVENT_MODELS
 
 Responses = dict[int | str, dict[str, Any]]
 
@@ -64,6 +66,20 @@ def event_stream(description: str) -> Responses:
             "content": {"text/event-stream": {"schema": {"type": "string"}}},
         }
     }
+
+
+def run_event_stream(description: str) -> Responses:
+    """A 200 that is (also) a run's events as Server-Sent Events: each frame's `event:` is
+    the event's type, `data:` the event as JSON and `id:` its stream id (for
+    `Last-Event-ID`); `x-events` gives the schema of each type's data. The last,
+    `run.finished`, carries the run as `GET /v1/runs/{id}` answers it."""
+    response = event_stream(description)
+    media = response[200]["content"]["text/event-stream"]
+    media["x-events"] = {
+        kind: inline_schema(AskResponse if kind == "run.finished" else model)
+        for kind, model in EVENT_MODELS.items()
+    }
+    return response
 
 
 def inline_schema(model: type[BaseModel]) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from hypereyes_gateway.api import AskOptions, AskResponse
 from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
-from hypereyes_gateway.openapi import errors, event_stream
+from hypereyes_gateway.openapi import errors, run_event_stream
 from hypereyes_gateway.routes.runs import stream
 from hypereyes_orchestrator.api import RunInfo, RunOptions
 
@@ -22,7 +22,10 @@ router = APIRouter(tags=["ask"])
     response_model=AskResponse,
     response_model_exclude_none=True,
     responses={
-        **event_stream("With `options.stream` or `Accept: text/event-stream`: the run's events."),
+        **run_event_stream(
+            "The answer; or, with `options.stream` or `Accept: text/event-stream`, the run's "
+            "events."
+        ),
         **errors(400, 401, 404, 410, 413, 415, 422, 429, 503, 504),
     },
     openapi_extra=forms.ASK_BODY,

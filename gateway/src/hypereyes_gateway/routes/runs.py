@@ -10,7 +10,7 @@ from hypereyes_gateway import metrics, sse
 from hypereyes_gateway.api import AskResponse
 from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.gateway import Gateway
-from hypereyes_gateway.openapi import errors, event_stream
+from hypereyes_gateway.openapi import errors, run_event_stream
 from hypereyes_orchestrator.events import RunFinished
 
 EVENT_ID = r"^\d{1,20}(-\d{1,20})?$"
@@ -35,7 +35,7 @@ async def run(
     # No media type of its own: the 200 is documented as the event stream alone.
     response_class=Response,
     responses={
-        **event_stream("The run's events, each `data:` a JSON object, until `run.finished`."),
+        **run_event_stream("The run's events, from the start or after `Last-Event-ID`."),
         **errors(401, 404, 422),
     },
 )

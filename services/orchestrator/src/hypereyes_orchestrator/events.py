@@ -177,3 +177,16 @@ class RunEvent(BaseModel):
     @property
     def type(self) -> EventType:
         return self.data.type
+
+
+EVENT_MODELS: dict[EventType, type[BaseModel]] = {
+    "run.started": RunStarted,
+    "turn.started": TurnStarted,
+    "model.output": ModelOutput,
+    "tool.started": ToolStarted,
+    "tool.finished": ToolFinished,
+    "answer": Answer,
+    "error": RunError,
+    "run.finished": RunFinished,
+}
+"""Each event type's model, for documents (the gateway's OpenAPI) and readers."""
