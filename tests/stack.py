@@ -19,7 +19,7 @@ from tests.procs import (
     start_worker,
 )
 
-KEYS = ("hx-test-key-one", "hx-test-key-two")
+KEYS = ("hx-test-key-one", "hx-test-key-two", "hx-test-key-three")
 
 
 @dataclass

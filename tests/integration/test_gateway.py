@@ -138,10 +138,12 @@ async def test_runs_and_sessions_belong_to_their_key(hx: Stack, http: httpx.Asyn
     assert theirs.status_code == 404 and theirs.json()["error"]["param"] == "session_id"
 
 
-async def test_cancel_a_run(http: httpx.AsyncClient) -> None:
+async def test_cancelling_a_finished_run_changes_nothing(http: httpx.AsyncClient) -> None:
+    # A running run is cancelled in test_gateway_limits.py, whose policy is slow enough.
     done = (await http.post("/v1/ask", json={"question": "What is Hubble?"})).json()
     cancelled = await http.post(f"/v1/runs/{done['id']}/cancel")
     assert cancelled.status_code == 200 and cancelled.json()["status"] == "completed"  # too late
+    assert cancelled.json()["answer"] == done["answer"]
 
 
 def openai_client(hx: Stack, key: int = 0) -> openai.AsyncOpenAI:

@@ -1,9 +1,12 @@
 """Per-key limits and admission, decided before anything is queued: a one-run worker with
-a slow policy, a gateway allowing 1 run per key, a backlog of 1 and 3 requests a minute."""
+a slow policy, a gateway allowing 1 run per key, a backlog of 1 and 3 requests a minute.
+The slow policy (1.5 s a turn) also lets a client cancel a run while it runs."""
 
 import asyncio
 import base64
+import json
 from collections.abc import AsyncIterator, Iterator
+from typing import Any
 
 import httpx
 import pytest
@@ -70,3 +73,29 @@ async def test_limits_answer_429_with_retry_after_and_queue_nothing(
         assert (await runs.backlog()).waiting == 1  # nothing more was queued
         finished = [(await first).json(), (await second).json()]
     assert [f["status"] for f in finished] == ["completed", "completed"]
+
+
+async def test_a_running_run_is_cancelled_through_the_gateway(hx: Stack) -> None:
+    body = {"question": MOSAICS[0].question, "options": {"stream": True}}
+    headers = hx.headers(2)  # a key of its own: the limits test used up the others'
+    kinds: list[str] = []
+    finished: dict[str, Any] = {}
+    async with httpx.AsyncClient(base_url=hx.gateway, headers=headers, timeout=60) as http:
+        async with http.stream("POST", "/v1/ask", json=body) as stream:
+            assert stream.status_code == 200
+            run_id = stream.headers["x-run-id"]
+            async for line in stream.aiter_lines():
+                if line.startswith("event: "):
+                    kinds.append(line.removeprefix("event: "))
+                    if kinds == ["run.started", "turn.started"]:
+                        # Turn 0 waits on the policy (1.5 s): cancel it now, once.
+                        cancelling = await http.post(f"/v1/runs/{run_id}/cancel")
+                        assert cancelling.status_code == 200
+                        assert cancelling.json()["status"] == "running"
+                elif line.startswith("data: ") and kinds[-1:] == ["run.finished"]:
+                    finished = json.loads(line.removeprefix("data: "))
+        run = (await http.get(f"/v1/runs/{run_id}", params={"trajectory": "true"})).json()
+    assert kinds == ["run.started", "turn.started", "run.finished"]  # no model output came
+    assert finished["status"] == "cancelled" and finished["tool_rounds"] == 0
+    assert finished["error"] == "cancelled by the client"
+    assert run["status"] == "cancelled" and run["trajectory"] == []  # stopped inside turn 0
