@@ -147,3 +147,44 @@ def test_every_docs_page_is_linked_from_the_readme() -> None:
     assert PAGES
     linked = {_resolve(README, target)[0] for target in _links(README)}
     assert [page.name for page in PAGES if page.resolve() not in linked] == []
+
+
+PACKAGES = {
+    "hypereyes_cli": ROOT / "cli" / "src" / "hypereyes_cli",
+    "hypereyes_gateway": ROOT / "gateway" / "src" / "hypereyes_gateway",
+    "hypereyes_orchestrator": ROOT / "services" / "orchestrator" / "src" / "hypereyes_orchestrator",
+    "hypereyes_search": ROOT / "tool-adapters" / "search" / "src" / "hypereyes_search",
+    "hypereyes_policy_sim": ROOT / "services" / "policy-sim" / "src" / "hypereyes_policy_sim",
+    "hypereyes": ROOT / "services" / "hypereyes" / "src" / "hypereyes",
+}
+
+
+def _layout() -> dict[str, set[str]]:
+    """The README layout table: per package, the modules its rows name."""
+    named: dict[str, set[str]] = {}
+    package = None
+    for line in README.read_text().splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) != 3:
+            continue
+        bold = re.fullmatch(r"\*\*`(\w+)`\*\*", cells[1])
+        if bold:
+            package = bold.group(1)
+            named[package] = set()
+        elif package is not None and not cells[0]:
+            named[package].update(re.findall(r"`([\w/]+)`", cells[1]))
+        else:
+            package = None
+    return named
+
+
+@pytest.mark.parametrize("package", sorted(PACKAGES))
+def test_the_readme_layout_names_every_module(package: str) -> None:
+    src = PACKAGES[package]
+    modules = {
+        p.relative_to(src).with_suffix("").as_posix()
+        for p in src.rglob("*.py")
+        if p.name not in ("__init__.py", "__main__.py")
+    }
+    assert modules, package
+    assert sorted(modules - _layout().get(package, set())) == []

@@ -5,12 +5,12 @@ from typing import Annotated
 
 from pydantic import Field
 
-from hypereyes.settings import ServiceSettings
+from hypereyes_orchestrator.settings import RunStoreSettings
 
 Positive = Annotated[int, Field(ge=1)]
 
 
-class GatewaySettings(ServiceSettings):
+class GatewaySettings(RunStoreSettings):
     PORT: Annotated[int, Field(ge=1, le=65535)] = 8080
     HYPEREYES_API_KEYS: str = Field(
         "", description="Comma-separated sha256 hex digests of the accepted API keys."
@@ -52,9 +52,6 @@ class GatewaySettings(ServiceSettings):
     )
     GATEWAY_SESSION_TTL_S: Annotated[int, Field(ge=60)] = Field(
         3600, description="How long a session (its images and Q&A) is kept after its last use."
-    )
-    ORCH_RUN_TTL_S: Annotated[int, Field(ge=60)] = Field(
-        86_400, description="How long a run, its events and its images are kept."
     )
 
     def allowlist(self) -> list[str]:
