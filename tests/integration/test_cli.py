@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shlex
 import signal
 import socket
@@ -69,6 +70,9 @@ def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_pat
         asked = run([*HYPEREYES, *argv, "--url", gateway], env=env)
         assert asked.returncode == 0, asked.stderr
         assert "[turn 1]" in asked.stdout and "completed · " in asked.stdout
+        # Each region with its new id and box, from the typed events (no text re-parsed).
+        assert re.search(r"→ image_search img_0: img_1 \[[\d., ]+\], img_2 \[", asked.stdout)
+        assert re.search(r"^    img_1: \d+ results$", asked.stdout, flags=re.M)
         as_json = run([*HYPEREYES, *argv, "--url", gateway, "--json"], env=env)
         assert as_json.returncode == 0, as_json.stderr
         assert json.loads(as_json.stdout)["tool_rounds"] == 2  # JSON only, for scripts
