@@ -255,7 +255,7 @@ async def test_a_public_name_resolving_to_any_internal_address_is_refused(
 ) -> None:
     dns = FakeDNS({"images.example.com": answer})
     message = await refused(make_fetcher(resolver=dns), "https://images.example.com/cat.png")
-    assert "'images.example.com' resolves to a non-public address" in message
+    assert "the host 'images.example.com', which does not resolve to a public" in message
     assert "publicly reachable" in message
     # The internal address itself is not told to the user.
     assert not any(address in message for address in answer)
@@ -366,7 +366,20 @@ async def test_connection_and_dns_failures_say_so(make_fetcher: MakeFetcher) -> 
     message = await refused(fetcher, f"http://127.0.0.1:{free_port()}/image")
     assert "could not be fetched: could not connect to '127.0.0.1'" in message
     message = await refused(fetcher, "https://no-such-host.example/cat.png")
-    assert "'no-such-host.example' of the image URL could not be resolved" in message
+    assert "the host 'no-such-host.example', which does not resolve to a public" in message
+
+
+async def test_an_internal_name_and_a_missing_one_get_the_same_answer(
+    make_fetcher: MakeFetcher,
+) -> None:
+    # Else anyone could probe which internal names exist through the error message.
+    dns = FakeDNS({"db.internal": ["10.0.0.5"], "cache.internal": ["fd00::5"]})
+    fetcher = make_fetcher(resolver=dns)
+    answers = {
+        name: (await refused(fetcher, f"https://{name}/x.png")).replace(name, "NAME")
+        for name in ("db.internal", "cache.internal", "missing.internal")
+    }
+    assert len(set(answers.values())) == 1, answers
 
 
 async def test_https_is_pinned_with_the_hostname_as_sni_and_certificate_name(
@@ -397,7 +410,7 @@ async def test_the_system_resolver_is_used_by_default(server: _Server) -> None:
     fetcher = ImageFetcher(max_bytes=MAX_BYTES, timeout_s=5)
     try:
         message = await refused(fetcher, url(server, "/image", host="localhost"))
-        assert "'localhost' resolves to a non-public address" in message
+        assert "the host 'localhost', which does not resolve to a public address" in message
         assert server.paths == []
     finally:
         await fetcher.aclose()

@@ -60,6 +60,16 @@ class FetchError(Exception):
     in a 400/422 response body). Never includes stack traces or internal details."""
 
 
+def _unreachable(host: str, hop: int) -> FetchError:
+    """One answer whether a name does not resolve or resolves to a non-public address:
+    telling the two apart would let anyone probe which internal names exist."""
+    where = "redirects to" if hop else "names"
+    return FetchError(
+        f"the image URL {where} the host {host!r}, which does not resolve to a public "
+        "address; use a publicly reachable image URL"
+    )
+
+
 async def _system_resolver(host: str, port: int) -> list[str]:
     infos = await asyncio.get_running_loop().getaddrinfo(host, port, type=socket.SOCK_STREAM)
     return list(dict.fromkeys(str(info[4][0]) for info in infos))
@@ -132,22 +142,20 @@ class ImageFetcher:
     async def _checked_address(self, url: httpx.URL, hop: int) -> IPAddress:
         host = _hostname(url)
         literal = _ip_or_none(host)
-        addresses = [literal] if literal is not None else await self._lookup(url, host)
+        addresses = [literal] if literal is not None else await self._lookup(url, host, hop)
         if host not in self._allowed_hosts:
             for address in addresses:
                 self._check_address(address, host, is_literal=literal is not None, hop=hop)
         return addresses[0]
 
-    async def _lookup(self, url: httpx.URL, host: str) -> list[IPAddress]:
+    async def _lookup(self, url: httpx.URL, host: str, hop: int) -> list[IPAddress]:
         try:
             answers = await self._resolve(host, url.port or _DEFAULT_PORTS[url.scheme])
         except (OSError, UnicodeError):  # no such name, or one the IDNA codec rejects
             answers = []
         addresses = [a for a in map(_ip_or_none, answers) if a is not None]
         if not addresses or len(addresses) != len(answers):
-            raise FetchError(
-                f"the host {host!r} of the image URL could not be resolved; check the URL"
-            )
+            raise _unreachable(host, hop)
         return addresses
 
     def _check_address(self, address: IPAddress, host: str, *, is_literal: bool, hop: int) -> None:
@@ -156,16 +164,11 @@ class ImageFetcher:
         why = non_public_reason(address)
         if why is None:
             return
-        # Say which address only for literals the user typed: a resolved address would tell
-        # strangers what our internal DNS answers.
-        what = (
-            f"{address}: {why} address"
-            if is_literal
-            else f"{host!r} resolves to a non-public address"
-        )
+        if not is_literal:
+            raise _unreachable(host, hop)
         where = "redirects to a host that" if hop else "points to a host that"
         raise FetchError(
-            f"the image URL {where} is not on the public internet ({what}); "
+            f"the image URL {where} is not on the public internet ({address}: {why} address); "
             "use a publicly reachable image URL"
         )
 
