@@ -100,6 +100,14 @@ async def test_ask_streams_events_and_a_reconnect_continues_after_the_last_id(
     run_id = response.headers["x-run-id"]
     again = await http.get(f"/v1/runs/{run_id}/events", headers={"Last-Event-ID": events[2]["id"]})
     assert [e["id"] for e in sse_events(again.text)] == [e["id"] for e in events[3:]]
+    # What a browser's EventSource sends once the server closed a finished stream: its last
+    # id. The stream ends at once, with nothing; so it does from any id past the end.
+    ends = 10  # seconds: a stream that never ended would be cut by the client's timeout
+    for last in (events[-1]["id"], "18446744073709551615-18446744073709551615"):
+        resumed = await http.get(
+            f"/v1/runs/{run_id}/events", headers={"Last-Event-ID": last}, timeout=ends
+        )
+        assert resumed.status_code == 200 and sse_events(resumed.text) == []
 
 
 async def test_a_follow_up_reuses_the_sessions_images_and_answers(

@@ -472,6 +472,24 @@ CASES = [
         "after",
         id="bad-after",
     ),
+    # Ids past Redis's 64-bit parts: refused here, not a 200 that then breaks off.
+    pytest.param(
+        Req(
+            method="GET",
+            path="/v1/runs/{run}/events",
+            headers={"Last-Event-ID": "18446744073709551616-0"},
+            auth=1,
+        ),
+        422,
+        "each at most 2^64 - 1",
+        id="last-event-id-over-64-bits",
+    ),
+    pytest.param(
+        Req(method="GET", path="/v1/runs/{run}/events?after=1-99999999999999999999", auth=1),
+        422,
+        "each at most 2^64 - 1",
+        id="after-over-64-bits",
+    ),
     # Multipart forms
     pytest.param(
         form(upload("a.jpg", jpeg, "image/jpeg")),

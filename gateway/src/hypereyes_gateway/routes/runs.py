@@ -11,9 +11,8 @@ from hypereyes_gateway.api import AskResponse
 from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openapi import errors, run_event_stream
-from hypereyes_orchestrator.events import RunFinished
+from hypereyes_orchestrator.events import EventId, RunFinished
 
-EVENT_ID = r"^\d{1,20}(-\d{1,20})?$"
 router = APIRouter(prefix="/v1/runs/{run_id}", tags=["runs"])
 
 
@@ -43,8 +42,8 @@ async def events(
     gateway: GatewayDep,
     key_id: KeyId,
     run_id: str,
-    last_event_id: Annotated[str | None, Header(pattern=EVENT_ID)] = None,
-    after: Annotated[str | None, Query(pattern=EVENT_ID)] = None,
+    last_event_id: Annotated[EventId | None, Header()] = None,
+    after: Annotated[EventId | None, Query()] = None,
 ) -> EventSourceResponse:
     """The run's events as Server-Sent Events, from the start or after `Last-Event-ID`
     (or `?after=`), until `run.finished`."""

@@ -18,10 +18,9 @@ from opentelemetry import propagate
 from redis.asyncio import Redis
 
 from hypereyes.imagestore import ImageStore
-from hypereyes_orchestrator.api import RunInfo, RunOptions, RunRequest, RunResult
-from hypereyes_orchestrator.events import RunEvent
+from hypereyes_orchestrator.api import FINAL_STATUSES, RunInfo, RunOptions, RunRequest, RunResult
+from hypereyes_orchestrator.events import RunEvent, is_event_id
 from hypereyes_orchestrator.store import (
-    EVENT_ID,
     RUN_ID,
     RUN_TTL_S,
     Backlog,
@@ -72,18 +71,29 @@ class OrchestratorClient:
         self, run_id: str, after: str = "0-0", *, poll_ms: int = 1000
     ) -> AsyncIterator[RunEvent]:
         """The run's events after the event id `after` (all of them by default), as they
-        come, until `run.finished`. Raises RunNotFound for a run that doesn't exist."""
-        if not EVENT_ID.match(after):
+        come, until `run.finished`; at once nothing more for a finished run whose
+        `run.finished` is at or before `after`. Raises RunNotFound for a run that doesn't
+        exist."""
+        if not is_event_id(after):
             raise ValueError("`after` is an event id such as 1765700000000-0")
+        waits = False  # the first read doesn't wait: a finished run's stream ends at once
+        finished = False
         while True:
-            batch = await self._store.events(run_id, after, block_ms=poll_ms)
+            batch = await self._store.events(
+                run_id, after, block_ms=poll_ms if waits and not finished else None
+            )
             for event in batch.events:
                 yield event
-            if batch.ended:
+            if batch.ended or (finished and batch.last == after):
                 return
-            if batch.last == after and not await self._store.exists(run_id):
-                raise RunNotFound(run_id)
-            after = batch.last
+            if batch.last == after:  # nothing new: is anything more to come?
+                status = await self._store.status(run_id)
+                if status is None:
+                    raise RunNotFound(run_id)
+                # Its last events are in the stream by now (one script writes them and the
+                # status): read on without waiting, and end when nothing more is there.
+                finished = status in FINAL_STATUSES
+            after, waits = batch.last, True
 
     async def wait(self, run_id: str) -> RunResult:
         """Follow the run to its end and return its result (wrap it in a timeout)."""

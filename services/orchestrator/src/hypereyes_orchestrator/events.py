@@ -14,9 +14,10 @@ answer, the cost. This module is the only place their shapes are defined.
                 ...
 """
 
+import re
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field, TypeAdapter
+from pydantic import AfterValidator, BaseModel, Field, TypeAdapter
 
 from hypereyes_orchestrator.api import RunSummary
 from hypereyes_search.api import SearchItem
@@ -164,6 +165,27 @@ EventType = Literal[
     "error",
     "run.finished",
 ]
+
+
+_EVENT_ID = re.compile(r"\d{1,20}(-\d{1,20})?")
+_MAX_ID_PART = 2**64 - 1
+
+
+def is_event_id(value: str) -> bool:
+    """Whether `value` is a stream id Redis takes: `ms` or `ms-seq`, each at most 2^64 - 1."""
+    return _EVENT_ID.fullmatch(value) is not None and all(
+        int(part) <= _MAX_ID_PART for part in value.split("-")
+    )
+
+
+def _event_id(value: str) -> str:
+    if not is_event_id(value):
+        raise ValueError("an event id is `ms` or `ms-seq` (each at most 2^64 - 1), as sent")
+    return value
+
+
+EventId = Annotated[str, AfterValidator(_event_id)]
+"""An event's stream id, as a reader gives it back (`Last-Event-ID`, `?after=`)."""
 
 
 class RunEvent(BaseModel):

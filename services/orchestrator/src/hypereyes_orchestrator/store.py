@@ -40,7 +40,6 @@ EVENTS_MAXLEN = 10_000
 RUN_TTL_S = 86_400
 """How long a run, its events and its images are kept by default (`ORCH_RUN_TTL_S`)."""
 RUN_ID = re.compile(r"^[A-Za-z0-9_.:-]{1,100}$")
-EVENT_ID = re.compile(r"^\d{1,20}(-\d{1,20})?$")
 _FIELDS = ("request", "status", "attempts", "turns", "created_ms", "started_ms", "finished_ms")
 
 
@@ -274,11 +273,14 @@ class RunStore:
             result=parsed,
         )
 
-    async def exists(self, run_id: str) -> bool:
-        return bool(await self.redis.exists(run_key(run_id)))
+    async def status(self, run_id: str) -> str | None:
+        """`queued`, `running`, a final status, or None: no such run."""
+        status = await self.redis.hget(run_key(run_id), "status")
+        return _text(status) if status is not None else None
 
-    async def events(self, run_id: str, after: str, *, block_ms: int) -> EventBatch:
-        """The run's events after the id `after`, waiting up to `block_ms` for one."""
+    async def events(self, run_id: str, after: str, *, block_ms: int | None) -> EventBatch:
+        """The run's events after the id `after`, waiting up to `block_ms` for one (None:
+        not at all)."""
         reply: Any = await self.redis.xread({events_key(run_id): after}, count=100, block=block_ms)
         events: list[RunEvent] = []
         last, ended = after, False
