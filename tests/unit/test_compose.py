@@ -7,7 +7,6 @@ class) and the routes its health check calls. Where `docker compose` is installe
 `docker compose config -q` checks the file as well (in the first test).
 """
 
-import importlib.util
 import os
 import re
 import shutil
@@ -26,6 +25,7 @@ from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_search.settings import SearchSettings
+from tests.routes import serves
 
 ROOT = Path(__file__).parents[2]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
@@ -169,12 +169,6 @@ def _default_port(settings: type[BaseSettings]) -> int:
     port = settings.model_fields["PORT"].default
     assert isinstance(port, int)
     return port
-
-
-def _serves(module: str, path: str) -> bool:
-    spec = importlib.util.find_spec(module)
-    assert spec is not None and spec.origin is not None
-    return f'@app.get("{path}")' in Path(spec.origin).read_text()
 
 
 def _example_env(**overrides: str) -> dict[str, str]:
@@ -433,12 +427,12 @@ def test_every_service_restarts_has_limits_and_ours_have_health_checks() -> None
         assert test[:3] == ["CMD", "python", "-c"], name
         url = f"http://127.0.0.1:{_default_port(ours.settings)}{ours.health_path}"
         assert f"'{url}'" in test[3], name
-        assert _serves(ours.app_module, ours.health_path), f"{name} serves no {ours.health_path}"
+        assert serves(ours.app_module, ours.health_path), f"{name} serves no {ours.health_path}"
         # The image's own HEALTHCHECK (the Dockerfile's HEALTH, /healthz unless set).
         args = _services()[name]["build"]["args"]
         assert int(args["PORT"]) == _default_port(ours.settings), name
         liveness = args.get("HEALTH", "/healthz")
-        assert _serves(ours.app_module, liveness), f"{name} serves no {liveness}"
+        assert serves(ours.app_module, liveness), f"{name} serves no {liveness}"
     orchestrator = _services()["orchestrator"]
     assert orchestrator["deploy"]["replicas"] == 2
     assert "ports" not in orchestrator, "two replicas cannot publish one host port"

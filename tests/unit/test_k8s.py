@@ -27,6 +27,7 @@ from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_orchestrator.store import GROUP, STREAM
 from hypereyes_search.settings import SearchSettings
+from tests.routes import serves
 
 ROOT = Path(__file__).parents[2]
 K8S = ROOT / "deploy" / "k8s"
@@ -120,10 +121,6 @@ def _source(module: str) -> str:
     spec = importlib.util.find_spec(module)
     assert spec is not None and spec.origin is not None
     return Path(spec.origin).read_text()
-
-
-def _serves(module: str, path: str) -> bool:
-    return f'@app.get("{path}")' in _source(module)
 
 
 def _selects(selector: dict[str, str], labels: dict[str, str]) -> bool:
@@ -249,7 +246,7 @@ def test_probes_call_routes_the_apps_serve_on_their_ports() -> None:
         assert port == {"name": "http", "containerPort": _default_port(ours.settings)}, name
         for probe, path in (("livenessProbe", "/healthz"), ("readinessProbe", "/readyz")):
             assert container[probe]["httpGet"] == {"path": path, "port": "http"}, (name, probe)
-            assert _serves(ours.app_module, path), f"{ours.app_module} serves no {path}"
+            assert serves(ours.app_module, path), f"{ours.app_module} serves no {path}"
         assert "PORT" not in {e["name"] for e in container.get("env", [])}
     vllm = _container("vllm")
     assert vllm["ports"] == [{"name": "http", "containerPort": 8000}]
