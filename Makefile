@@ -29,7 +29,10 @@ coverage: env prometheus
 
 # The real-vLLM tier: vLLM (CPU build) in its own environment outside the repo, a tiny
 # Qwen3-VL checkpoint built locally; see tests/vllm/NOTES.md.
+# The environment is built (or reused) first: on a new machine that takes minutes, more than
+# a test's timeout.
 test-vllm: env
+	bash tests/vllm/setup_env.sh
 	.venv/bin/python -m pytest tests/vllm -m vllm -o addopts= -p no:cacheprovider $(PYTEST_ARGS)
 
 # The observability tests run the real Prometheus server and promtool: Debian's package.
