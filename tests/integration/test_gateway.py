@@ -158,6 +158,39 @@ def openai_client(hx: Stack, key: int = 0) -> openai.AsyncOpenAI:
     return openai.AsyncOpenAI(base_url=f"{hx.gateway}/v1", api_key=hx.keys[key], max_retries=0)
 
 
+async def test_a_chats_earlier_messages_are_cleaned_and_bounded_before_they_count(
+    hx: Stack, http: httpx.AsyncClient, runs: OrchestratorClient
+) -> None:
+    redis = Redis.from_url(hx.redis_url)
+    try:
+
+        async def budgets() -> dict[bytes, Any]:
+            return {k: await redis.get(k) async for k in redis.scan_iter("hx:limit:rpm:*")}
+
+        before = await budgets()
+        long = [{"role": "user", "content": "x" * 20_000}, {"role": "assistant", "content": "y"}]
+        body = {"model": "hypereyes", "messages": [*long, {"role": "user", "content": "Q?"}]}
+        refused = await http.post("/v1/chat/completions", json=body)
+        assert refused.status_code == 400 and "the limit is 16,000" in refused.text
+        assert await budgets() == before  # not counted against the key
+    finally:
+        await redis.aclose()
+    # A lone surrogate in an earlier message (JSON allows the escape) is cleaned, as one in
+    # the question is, instead of failing the run's submission.
+    raw = (
+        '{"model": "hypereyes", "messages": [{"role": "user", "content": "Who is \\ud800?"},'
+        ' {"role": "assistant", "content": "Nobody."},'
+        ' {"role": "user", "content": "What is Hubble?"}]}'
+    )
+    headers = {"Content-Type": "application/json"}
+    answered = await http.post("/v1/chat/completions", content=raw, headers=headers)
+    assert answered.status_code == 200, answered.text
+    run = await runs.get(answered.json()["hypereyes"]["run_id"])
+    question = run.request.question
+    assert "Q: Who is \ufffd" in question and "?\nA: Nobody." in question
+    assert question.encode()  # nothing left that UTF-8 can't carry
+
+
 async def test_openai_sdk_models_and_a_completion_with_reasoning(hx: Stack) -> None:
     client = openai_client(hx)
     models = await client.models.list()

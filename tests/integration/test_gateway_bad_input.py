@@ -125,6 +125,7 @@ async def stored(redis: Redis) -> set[str]:
 
 # The table
 
+DEEP_JSON = b"[" * 100_000 + b"]" * 100_000
 Json = Callable[[Stack], Any]
 Files = Callable[[], list[tuple[str, tuple[str, bytes, str]]]]
 
@@ -223,6 +224,12 @@ CASES = [
     # The body
     pytest.param(Req(content=lambda: b""), 422, "not valid JSON", id="empty-body"),
     pytest.param(Req(content=lambda: b"{question: hi"), 422, "not valid JSON", id="not-json"),
+    pytest.param(
+        Req(content=lambda: b'{"question": "q", "images": ' + DEEP_JSON + b"}"),
+        422,
+        "recursion limit exceeded",
+        id="nested-too-deeply",
+    ),
     pytest.param(
         Req(content=lambda: b'{"question": "\xff\xfe"}'), 422, "not valid JSON", id="not-utf8"
     ),
@@ -498,6 +505,12 @@ CASES = [
         id="form-no-question",
     ),
     pytest.param(
+        form(question="hi", options=DEEP_JSON.decode()),
+        422,
+        "`options` is not valid JSON (recursion limit exceeded",
+        id="form-options-nested-too-deeply",
+    ),
+    pytest.param(
         form(upload("notes.txt", lambda: b"just some notes", "text/plain"), question=QUESTION),
         422,
         "image[0] (notes.txt): the data is not an image",
@@ -642,6 +655,21 @@ CASES = [
         400,
         "not valid JSON",
         id="chat-not-json",
+    ),
+    # JSON nested past any parser's depth: a 400 that says so, not a crash.
+    pytest.param(
+        Req(content=lambda: DEEP_JSON, path="/v1/chat/completions"),
+        400,
+        "nested too deeply",
+        id="chat-nested-too-deeply",
+    ),
+    # The whole conversation is bounded, as the policy will read it, before it counts
+    # against the key (test_gateway.py checks the count).
+    pytest.param(
+        chat(user("x" * 9_000), {"role": "assistant", "content": "y" * 9_000}, user()),
+        400,
+        "the earlier exchanges are 18,0",
+        id="chat-history-over-the-limit",
     ),
     pytest.param(
         Req(json=lambda _: [user()], path="/v1/chat/completions"),

@@ -101,4 +101,8 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(HTTPException)
     async def _http(request: Request, exc: HTTPException) -> JSONResponse:
         headers = dict(exc.headers) if exc.headers else None
-        return respond(request, ApiError(exc.status_code, str(exc.detail), headers=headers))
+        message = str(exc.detail)
+        if isinstance(exc.__cause__, RecursionError):  # FastAPI's body parser gave up
+            message = "the body is nested too deeply to be read; send flatter JSON"
+            metrics.REJECTED.labels("invalid").inc()
+        return respond(request, ApiError(exc.status_code, message, headers=headers))

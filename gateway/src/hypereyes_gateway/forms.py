@@ -1,11 +1,11 @@
 """The `/v1/ask` body, read by hand because it comes in two shapes: JSON (`AskRequest`) or
 a multipart form (the question and options as fields, the images as uploaded files)."""
 
-import json
 from typing import Any
 
 from fastapi import Request
 from pydantic import ValidationError
+from pydantic_core import from_json
 from starlette.datastructures import FormData, UploadFile
 
 from hypereyes.errors import describe_location
@@ -90,12 +90,13 @@ async def _form(form: FormData) -> tuple[AskRequest, list[ImageSource]]:
         raise _form_error("the form has no `question` field", "question")
     try:
         if "options" in fields:
-            fields["options"] = json.loads(fields["options"])
+            # pydantic's parser: bounded nesting (json.loads recurses until it crashes).
+            fields["options"] = from_json(fields["options"])
         return AskRequest.model_validate(fields), uploads
     except ValidationError as exc:
         raise _invalid(exc) from None
-    except json.JSONDecodeError:
-        raise _form_error("`options` is not valid JSON", "options") from None
+    except ValueError as exc:
+        raise _form_error(f"`options` is not valid JSON ({exc})", "options") from None
 
 
 def _form_error(message: str, param: str) -> ApiError:
@@ -105,7 +106,9 @@ def _form_error(message: str, param: str) -> ApiError:
 def _invalid(exc: ValidationError) -> ApiError:
     first = exc.errors()[0]
     if first.get("type") == "json_invalid":
-        return ApiError(422, "the body is not valid JSON", reason="invalid")
+        detail = (first.get("ctx") or {}).get("error")
+        why = f" ({detail})" if detail else ""
+        return ApiError(422, f"the body is not valid JSON{why}", reason="invalid")
     param = describe_location(first.get("loc", ()))
     more = f" (and {exc.error_count() - 1} more problems)" if exc.error_count() > 1 else ""
     return ApiError(

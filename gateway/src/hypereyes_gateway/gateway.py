@@ -1,10 +1,12 @@
 """What the gateway does with a question, whichever API it came in by: check, admit,
 queue, then follow the run.
 
-The order is the contract: the per-minute limit first (cheap, protects the rest), then
-the inputs (question, images fetched and decoded, session), then admission (a worker is
-alive, the backlog and the key's concurrent runs are within bounds), and only then is
-anything stored or queued. A refusal at any step leaves nothing behind.
+The order is the contract: the size of what the request itself carries (its earlier
+exchanges, its number of images: a request too large doesn't count against the key), then
+the per-minute limit (cheap, protects the rest), then the inputs (question, session and
+its context, images fetched and decoded), then admission (a worker is alive, the backlog
+and the key's concurrent runs are within bounds), and only then is anything stored or
+queued. A refusal at any step leaves nothing behind.
 """
 
 import uuid
@@ -45,6 +47,7 @@ class Ask:
     api: str = "ask"
     question_param: str = "question"
     image_param: str = "images"
+    session_param: str = "session_id"
     keep_session: bool = True
     """Chat completions carry their context in the request: no session is kept."""
 
@@ -70,13 +73,18 @@ class Gateway:
 
     async def submit(self, key_id: str, ask: Ask) -> str:
         """Check, admit and queue `ask`; the run's id."""
+        # What the request itself carries, bounded before it counts against the key.
+        carried = self._inputs.context(ask.history, param=ask.question_param)
+        self._inputs.count(len(ask.images), param=ask.image_param)
         _admit(await self._limits.request(key_id), "rate", "requests per minute")
         question = self._inputs.question(ask.question, param=ask.question_param)
         session = await self._session(key_id, ask.session_id)
         self._inputs.count(len(session.images) + len(ask.images), param=ask.image_param)
+        history = self._inputs.context(
+            [*await self._earlier(session), *carried], param=ask.session_param
+        )
         new_images = [await self._image(source, n, ask) for n, source in enumerate(ask.images)]
         images = await self._stored(session) + new_images
-        history = [*await self._earlier(session), *ask.history]
         await self._admission()
         run_id = f"run_{uuid.uuid4().hex}"
         _admit(

@@ -9,9 +9,11 @@ import asyncio
 import base64
 import binascii
 import re
+from collections.abc import Sequence
 
 from hypereyes.images import ImageError, decode_image
 from hypereyes.protocol.actions import clean_text
+from hypereyes.protocol.prompts import follow_up
 from hypereyes_gateway import metrics
 from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
@@ -44,6 +46,20 @@ class Inputs:
                 param=param,
             )
         return question
+
+    def context(self, history: Sequence[tuple[str, str]], *, param: str) -> list[tuple[str, str]]:
+        """Earlier exchanges as the policy will read them: the text cleaned as a question's
+        is, and all of it within `GATEWAY_MAX_CONTEXT_CHARS`."""
+        cleaned = [(clean_text(q).strip(), clean_text(a).strip()) for q, a in history]
+        size = len(follow_up("", cleaned))
+        limit = self._settings.GATEWAY_MAX_CONTEXT_CHARS
+        if size > limit:
+            raise InputError(
+                f"the earlier exchanges are {size:,} characters; the limit is {limit:,} "
+                "(send fewer or shorter earlier messages, or start a new conversation)",
+                param=param,
+            )
+        return cleaned
 
     def count(self, n: int, *, param: str = "images") -> None:
         limit = self._settings.GATEWAY_MAX_IMAGES

@@ -30,6 +30,11 @@ class GatewaySettings(RunStoreSettings):
         40_000_000, description="Decoded pixels of one image (bomb guard)."
     )
     GATEWAY_MAX_QUESTION_CHARS: Positive = Field(4000, description="Length of a question.")
+    GATEWAY_MAX_CONTEXT_CHARS: Positive = Field(
+        16_000,
+        description="Length of the earlier exchanges a question carries as context (a chat's "
+        "earlier messages, a session's earlier questions and answers), as the policy reads them.",
+    )
     GATEWAY_RATE_LIMIT_RPM: Positive = Field(
         60, description="Requests per minute per API key (all gateway replicas together)."
     )
