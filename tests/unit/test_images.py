@@ -4,7 +4,7 @@ import hashlib
 import io
 
 import pytest
-from PIL import Image
+from PIL import Image, ImageChops
 
 from hypereyes import images
 from hypereyes.images import ImageError
@@ -159,3 +159,54 @@ def test_derived_images_are_deterministic() -> None:
         for _ in range(2)
     ]
     assert crops[0] == crops[1]
+
+
+def _gray() -> Image.Image:
+    return Image.linear_gradient("L").resize((64, 64))
+
+
+def _tones(mode: str) -> tuple[Image.Image, Image.Image]:
+    """An image in `mode` and the RGB image a viewer shows for it."""
+    gray = _gray()
+    if mode == "I;16":  # 16-bit gray: 0…255 spread over 0…65535
+        return gray.convert("I").point(lambda v: v * 257).convert("I;16"), gray.convert("RGB")
+    if mode == "P;transparency":
+        palette = gray.convert("RGB").convert("P", palette=Image.Palette.ADAPTIVE, colors=64)
+        palette.info["transparency"] = palette.getpixel((0, 0))
+        shown = palette.convert("RGBA")
+        canvas = Image.new("RGB", shown.size, (255, 255, 255))
+        canvas.paste(shown, mask=shown.getchannel("A"))
+        return palette, canvas
+    if mode == "CMYK":
+        color = Image.merge("RGB", (gray, gray.rotate(90), gray.rotate(180)))
+        return color.convert("CMYK"), color
+    if mode in ("LA", "RGBA"):
+        opaque = gray.convert(mode)  # alpha 255 everywhere: the tones as they are
+        return opaque, gray.convert("RGB")
+    image = gray.convert(mode)
+    return image, image.convert("RGB")
+
+
+@pytest.mark.parametrize(
+    ("mode", "fmt", "tolerance"),
+    [
+        ("1", "PNG", 0),
+        ("L", "PNG", 0),
+        ("L", "JPEG", 6),
+        ("P", "GIF", 0),
+        ("P;transparency", "PNG", 0),
+        ("LA", "PNG", 0),
+        ("RGBA", "WEBP", 0),
+        ("CMYK", "JPEG", 12),
+        ("I;16", "PNG", 1),
+    ],
+)
+def test_every_mode_reaches_the_model_with_its_tones(mode: str, fmt: str, tolerance: int) -> None:
+    image, shown = _tones(mode)
+    out = io.BytesIO()
+    save = {"lossless": True} if fmt == "WEBP" else {}
+    image.save(out, fmt, **save)
+    decoded = images.decode_image(out.getvalue()).image
+    assert decoded.mode == "RGB" and decoded.size == shown.size
+    worst = max(high for _, high in ImageChops.difference(decoded, shown).getextrema())
+    assert worst <= tolerance, f"{mode} as {fmt}: tones off by up to {worst}"

@@ -102,7 +102,14 @@ def _plain(image: Image.Image) -> bool:
     )
 
 
+_WIDE_GRAY = ("I", "I;16", "I;16L", "I;16B", "I;16N")
+"""16-bit gray as PNG decodes it (and 32-bit integer gray): wider than `L`."""
+
+
 def _to_rgb(image: Image.Image) -> Image.Image:
+    if image.mode in _WIDE_GRAY:
+        # Keep the tones in 8 bits: convert("RGB") clips every value over 255 to white.
+        image = image.convert("I").point(lambda v: v / 256).convert("L")
     if image.mode == "RGB":
         image.load()
         return image
