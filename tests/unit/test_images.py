@@ -161,6 +161,12 @@ def test_derived_images_are_deterministic() -> None:
     assert crops[0] == crops[1]
 
 
+def _highest(band: Image.Image) -> float:
+    low, high = band.getextrema()
+    assert isinstance(high, int | float)
+    return high
+
+
 def _gray() -> Image.Image:
     return Image.linear_gradient("L").resize((64, 64))
 
@@ -208,5 +214,6 @@ def test_every_mode_reaches_the_model_with_its_tones(mode: str, fmt: str, tolera
     image.save(out, fmt, **save)
     decoded = images.decode_image(out.getvalue()).image
     assert decoded.mode == "RGB" and decoded.size == shown.size
-    worst = max(high for _, high in ImageChops.difference(decoded, shown).getextrema())
+    difference = ImageChops.difference(decoded, shown)
+    worst = max(_highest(difference.getchannel(band)) for band in "RGB")
     assert worst <= tolerance, f"{mode} as {fmt}: tones off by up to {worst}"
