@@ -162,7 +162,7 @@ def test_derived_images_are_deterministic() -> None:
 
 
 def _highest(band: Image.Image) -> float:
-    low, high = band.getextrema()
+    _, high = band.getextrema()
     assert isinstance(high, int | float)
     return high
 

@@ -69,6 +69,7 @@ class Gateway:
             redis,
             rpm=settings.GATEWAY_RATE_LIMIT_RPM,
             max_runs=settings.GATEWAY_MAX_CONCURRENT_RUNS,
+            run_ttl_s=settings.ORCH_RUN_TTL_S,
         )
 
     async def submit(self, key_id: str, ask: Ask) -> str:
@@ -88,9 +89,7 @@ class Gateway:
         await self._admission()
         run_id = f"run_{uuid.uuid4().hex}"
         _admit(
-            await self._limits.start_run(
-                key_id, run_id, ask.options.timeout_s, self._runs.finished
-            ),
+            await self._limits.start_run(key_id, run_id, self._runs.finished),
             "concurrency",
             "runs at once",
         )

@@ -3,9 +3,11 @@
 - Requests per minute: GCRA (the generic cell rate algorithm) on one key per API key,
   `hx:limit:rpm:{key}`, holding the theoretical arrival time; a full minute's budget may
   come as a burst. Redis's clock, so replicas agree.
-- Concurrent runs: `hx:limit:runs:{key}`, a sorted set of the key's unfinished runs scored
-  by when they must have ended (their deadline plus a margin). The caller prunes finished
-  runs first; an entry left by a crashed caller expires by its score.
+- Concurrent runs: `hx:limit:runs:{key}`, a sorted set of the key's unfinished runs. A
+  run holds its slot until it ends — finished, failed, cancelled, or expired from the
+  store — however long it waits in the queue: the caller prunes the ended ones first. The
+  scores are when a run's record expires (the run store's TTL), so an entry is dropped
+  with the run it names, never before.
 """
 
 import math
@@ -34,21 +36,20 @@ return {1, 0}
 """
 )
 
-# KEYS: runs key. ARGV: max, run id, its deadline ms from now. → {1, 0} | {0, retry ms}
+# KEYS: runs key. ARGV: max, run id, the run record's TTL ms, retry ms. → {1, 0} | {0, retry}
 _RUNS = (
     LUA_NOW_MS
     + """
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now)
-if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then
-  local first = redis.call('ZRANGE', KEYS[1], 0, 0, 'WITHSCORES')
-  return {0, math.max(1000, tonumber(first[2]) - now)}
-end
-local deadline = now + tonumber(ARGV[3])
-redis.call('ZADD', KEYS[1], deadline, ARGV[2])
-redis.call('PEXPIREAT', KEYS[1], deadline)
+if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then return {0, tonumber(ARGV[4])} end
+local expires = now + tonumber(ARGV[3])
+redis.call('ZADD', KEYS[1], expires, ARGV[2])
+redis.call('PEXPIREAT', KEYS[1], expires)
 return {1, 0}
 """
 )
+RETRY_MS = 5000
+"""When all of a key's slots are taken, when to try again: runs end at their own pace."""
 
 
 @dataclass(frozen=True)
@@ -63,10 +64,12 @@ def _decision(reply: list[int]) -> Decision:
 
 
 class Limits:
-    def __init__(self, redis: "Redis", *, rpm: int, max_runs: int) -> None:
+    def __init__(self, redis: "Redis", *, rpm: int, max_runs: int, run_ttl_s: int) -> None:
+        """`run_ttl_s`: how long the run store keeps a run (`ORCH_RUN_TTL_S`)."""
         self._redis = redis
         self._rpm = rpm
         self._max_runs = max_runs
+        self._run_ttl_ms = run_ttl_s * 1000
         self._rate = redis.register_script(_RATE)
         self._runs = redis.register_script(_RUNS)
 
@@ -79,20 +82,18 @@ class Limits:
         self,
         key_id: str,
         run_id: str,
-        deadline_s: float,
         finished: Callable[[list[str]], Awaitable[set[str]]],
     ) -> Decision:
-        """Take one of the key's run slots for `run_id` (until `deadline_s` at the most);
-        `finished` says which of the key's runs have ended, to free their slots first."""
+        """Take one of the key's run slots for `run_id`, until it ends; `finished` says which
+        of the key's runs have ended (or no longer exist), to free their slots first."""
         key = RUNS_KEY + key_id
         stored: list[Any] = await self._redis.zrange(key, 0, -1)
         members = [m.decode() for m in stored]
         done = await finished(members) if members else set()
         if done:
             await self._redis.zrem(key, *done)
-        margin_ms = 60_000  # queue wait and hand-overs come on top of the run's own deadline
-        deadline_ms = int(deadline_s * 1000) + margin_ms
-        return _decision(await self._runs(keys=[key], args=[self._max_runs, run_id, deadline_ms]))
+        args: list[str | int] = [self._max_runs, run_id, self._run_ttl_ms, RETRY_MS]
+        return _decision(await self._runs(keys=[key], args=args))
 
     async def end_run(self, key_id: str, run_id: str) -> None:
         await self._redis.zrem(RUNS_KEY + key_id, run_id)
