@@ -1,6 +1,7 @@
 """The gateway end to end: real processes (Redis, adapter, policy-sim, worker, gateway) and
 real clients — httpx for `/v1/ask`, the `openai` SDK for the OpenAI-compatible API."""
 
+import asyncio
 import base64
 import json
 from collections.abc import AsyncIterator, Iterator
@@ -126,6 +127,38 @@ async def test_a_follow_up_reuses_the_sessions_images_and_answers(
     assert request.question.startswith("Earlier in this conversation:\nQ: " + MOSAIC.question)
     assert f"A: {first['answer']}" in request.question
     assert request.question.endswith("Question: And who is on the right?")
+
+
+async def test_concurrent_follow_ups_lose_nothing_and_a_busy_session_says_so(
+    hx: Stack, http: httpx.AsyncClient, runs: OrchestratorClient
+) -> None:
+    first = (
+        await http.post(
+            "/v1/ask", json={"question": MOSAIC.question, "images": [{"data": data_url()}]}
+        )
+    ).json()
+    session = first["session_id"]
+    pictures = [(HERE / m.file).read_bytes() for m in MOSAICS]
+
+    async def follow_up(n: int) -> httpx.Response:
+        image = "data:image/jpeg;base64," + base64.b64encode(pictures[n % 3]).decode()
+        body = {"question": f"And {n}?", "session_id": session, "images": [{"data": image}]}
+        return await http.post("/v1/ask", json=body)
+
+    answers = await asyncio.gather(*(follow_up(n) for n in range(4)))
+    accepted = [a.json() for a in answers if a.status_code == 200]
+    refused = [a.json() for a in answers if a.status_code != 200]
+    assert accepted and all(a.status_code in (200, 409) for a in answers)
+    assert all("still being answered" in r["error"]["message"] for r in refused)
+    # Every accepted follow-up is in the session, nothing lost to a racing write.
+    redis = Redis.from_url(hx.redis_url)
+    try:
+        stored = json.loads(await redis.get(f"hx:session:{session}") or b"{}")
+    finally:
+        await redis.aclose()
+    assert [run for _, run in stored["runs"]] == [first["id"], *(a["id"] for a in accepted)]
+    assert len(stored["images"]) == 1 + len(accepted)
+    # (A follow-up while a question runs: test_gateway_limits.py, whose policy is slow.)
 
 
 async def test_runs_and_sessions_belong_to_their_key(hx: Stack, http: httpx.AsyncClient) -> None:

@@ -88,7 +88,13 @@ async def test_a_running_run_is_cancelled_through_the_gateway(hx: Stack) -> None
                 if line.startswith("event: "):
                     kinds.append(line.removeprefix("event: "))
                     if kinds == ["run.started", "turn.started"]:
-                        # Turn 0 waits on the policy (1.5 s): cancel it now, once.
+                        # Turn 0 waits on the policy (1.5 s): a follow-up in its session
+                        # is refused, saying why; then cancel the run, once.
+                        session = (await http.get(f"/v1/runs/{run_id}")).json()["session_id"]
+                        follow = {"question": "And then?", "session_id": session}
+                        busy = await http.post("/v1/ask", json=follow)
+                        assert busy.status_code == 409, busy.text
+                        assert f"(run {run_id}) is still being answered" in busy.text
                         cancelling = await http.post(f"/v1/runs/{run_id}/cancel")
                         assert cancelling.status_code == 200
                         assert cancelling.json()["status"] == "running"

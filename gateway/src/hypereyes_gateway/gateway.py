@@ -80,6 +80,7 @@ class Gateway:
         _admit(await self._limits.request(key_id), "rate", "requests per minute")
         question = self._inputs.question(ask.question, param=ask.question_param)
         session = await self._session(key_id, ask.session_id)
+        await self._idle(session)
         self._inputs.count(len(session.images) + len(ask.images), param=ask.image_param)
         history = self._inputs.context(
             [*await self._earlier(session), *carried], param=ask.session_param
@@ -96,14 +97,17 @@ class Gateway:
         metadata = {"key": key_id, "api": ask.api}
         if ask.keep_session:
             metadata["session_id"] = session.id
+            # The session names the run before the run exists: a race is refused here,
+            # before anything is queued, and a session never loses a question it accepted.
+            session.images += [content_hash(data) for data in new_images]
+            session.runs.append((question, run_id))
+            if not await self._sessions.save(session):
+                await self._limits.end_run(key_id, run_id)
+                raise _busy(None)
         await self._runs.submit(
             follow_up(question, history), images, ask.options, run_id=run_id, metadata=metadata
         )
         metrics.RUNS.labels(ask.api).inc()
-        if ask.keep_session:
-            session.images += [content_hash(data) for data in new_images]
-            session.runs.append((question, run_id))
-            await self._sessions.save(session)
         return run_id
 
     async def info(self, key_id: str, run_id: str) -> RunInfo:
@@ -146,6 +150,11 @@ class Gateway:
                 reason="invalid",
             )
         return session
+
+    async def _idle(self, session: Session) -> None:
+        """A follow-up needs the answer before it: refused while the last question runs."""
+        if session.runs and not await self._runs.finished([session.runs[-1][1]]):
+            raise _busy(session.runs[-1][1])
 
     async def _image(self, source: ImageSource, number: int, ask: Ask) -> bytes:
         param = f"{ask.image_param}[{number}]"
@@ -195,6 +204,19 @@ class Gateway:
                 headers={"Retry-After": "5"},
                 reason="backlog",
             )
+
+
+def _busy(running: str | None) -> ApiError:
+    """A follow-up while the session's last question (the run `running`, or one asked at
+    the same moment) is still being answered."""
+    which = f"the session's last question (run {running})" if running else "another question"
+    return ApiError(
+        409,
+        f"{which} is still being answered in this session; ask the follow-up once it has "
+        "its answer, or start a new session",
+        param="session_id",
+        reason="session_busy",
+    )
 
 
 def _admit(decision: Decision, reason: str, what: str) -> None:

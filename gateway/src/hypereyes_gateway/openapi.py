@@ -26,6 +26,10 @@ _ERRORS: dict[int, dict[str, Any]] = {
         "headers": {"WWW-Authenticate": {"schema": {"type": "string"}}},
     },
     404: {"description": "No such run, session or model (unknown, expired, or another key's)."},
+    409: {
+        "description": "The session's last question is still being answered: ask the "
+        "follow-up once it has its answer."
+    },
     410: {"description": "The session's images have expired: start a new session."},
     413: {"description": "The request body is over the size limit."},
     415: {"description": "The body is neither JSON nor a multipart form."},

@@ -26,7 +26,7 @@ router = APIRouter(tags=["ask"])
             "The answer; or, with `options.stream` or `Accept: text/event-stream`, the run's "
             "events."
         ),
-        **errors(400, 401, 404, 410, 413, 415, 422, 429, 503, 504),
+        **errors(400, 401, 404, 409, 410, 413, 415, 422, 429, 503, 504),
     },
     openapi_extra=forms.ASK_BODY,
 )
