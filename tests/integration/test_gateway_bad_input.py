@@ -81,6 +81,12 @@ def png() -> bytes:
     return encode(Image.new("RGB", (32, 32), (10, 200, 90)), "PNG")
 
 
+@functools.cache
+def big_png() -> bytes:
+    """30 M pixels in a few kB: under the per-image limit, three are over the request's."""
+    return encode(Image.new("1", (6000, 5000)), "PNG")
+
+
 def truncated_jpeg() -> bytes:
     photo = encode(Image.effect_noise((256, 256), 64).convert("RGB"), "JPEG")
     return photo[: len(photo) // 2]
@@ -539,6 +545,14 @@ CASES = [
         422,
         "9 images; the limit is 8",
         id="form-9-images",
+    ),
+    # Image bombs within the per-image limit: the request's images are bounded together,
+    # the third refused from its header before it is decoded.
+    pytest.param(
+        form(upload("big.png", big_png, "image/png", count=3), question=QUESTION),
+        422,
+        "over 80,000,000 pixels together",
+        id="form-pixels-over-the-request-limit",
     ),
     pytest.param(
         form(upload("big.jpg", oversized_jpeg, "image/jpeg"), question=QUESTION),

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from redis.asyncio import Redis
 
-from hypereyes.images import content_hash
+from hypereyes.images import content_hash, pixels
 from hypereyes.imagestore import ImageStore
 from hypereyes.protocol.prompts import follow_up
 from hypereyes_gateway import metrics
@@ -85,7 +85,7 @@ class Gateway:
         history = self._inputs.context(
             [*await self._earlier(session), *carried], param=ask.session_param
         )
-        new_images = [await self._image(source, n, ask) for n, source in enumerate(ask.images)]
+        new_images = await self._images_of(ask)
         images = await self._stored(session) + new_images
         await self._admission()
         run_id = f"run_{uuid.uuid4().hex}"
@@ -156,12 +156,22 @@ class Gateway:
         if session.runs and not await self._runs.finished([session.runs[-1][1]]):
             raise _busy(session.runs[-1][1])
 
-    async def _image(self, source: ImageSource, number: int, ask: Ask) -> bytes:
-        param = f"{ask.image_param}[{number}]"
-        if isinstance(source, tuple):
-            name, data = source
-            return await self._inputs.image_bytes(data, param=name or param)
-        return await self._inputs.image(source, param=param)
+    async def _images_of(self, ask: Ask) -> list[bytes]:
+        """The request's images, checked one by one within their pixel budget together."""
+        left = self._settings.GATEWAY_MAX_REQUEST_PIXELS
+        images = []
+        for number, source in enumerate(ask.images):
+            param = f"{ask.image_param}[{number}]"
+            if isinstance(source, tuple):
+                name, data = source
+                checked = await self._inputs.image_bytes(
+                    data, param=name or param, pixels_left=left
+                )
+            else:
+                checked = await self._inputs.image(source, param=param, pixels_left=left)
+            left -= pixels(checked) or 0
+            images.append(checked)
+        return images
 
     async def _earlier(self, session: Session) -> list[tuple[str, str]]:
         exchanges = []

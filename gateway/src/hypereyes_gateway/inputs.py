@@ -11,7 +11,7 @@ import binascii
 import re
 from collections.abc import Sequence
 
-from hypereyes.images import ImageError, decode_image
+from hypereyes.images import ImageError, decode_image, pixels
 from hypereyes.protocol.actions import clean_text
 from hypereyes.protocol.prompts import follow_up
 from hypereyes_gateway import metrics
@@ -66,7 +66,7 @@ class Inputs:
         if n > limit:
             raise InputError(f"{n} images; the limit is {limit} per request", param=param)
 
-    async def image(self, source: ImageInput, *, param: str) -> bytes:
+    async def image(self, source: ImageInput, *, param: str, pixels_left: int) -> bytes:
         if source.url is not None and not source.url.startswith("data:"):
             try:
                 with metrics.FETCH.time():
@@ -75,13 +75,23 @@ class Inputs:
                 raise InputError(f"{param}: {exc}", param=param) from None
         else:
             data = self._base64(source.data or source.url or "", param)
-        return await self.image_bytes(data, param=param)
+        return await self.image_bytes(data, param=param, pixels_left=pixels_left)
 
-    async def image_bytes(self, data: bytes, *, param: str) -> bytes:
+    async def image_bytes(self, data: bytes, *, param: str, pixels_left: int) -> bytes:
+        """`data`, checked; `pixels_left`: what the request's images may still have
+        together (decoded pixels, read from the header before anything is decoded)."""
         limit = self._settings.GATEWAY_MAX_IMAGE_BYTES
         if len(data) > limit:
             raise InputError(
                 f"{param}: the image is {len(data):,} bytes; the limit is {limit:,}", param=param
+            )
+        count = pixels(data) or 0
+        if count > pixels_left and count <= self._settings.GATEWAY_MAX_IMAGE_PIXELS:
+            total = self._settings.GATEWAY_MAX_REQUEST_PIXELS
+            raise InputError(
+                f"{param}: with this image ({count:,} pixels) the request's images are over "
+                f"{total:,} pixels together; send fewer or smaller images",
+                param=param,
             )
         try:
             decoded = await asyncio.to_thread(

@@ -29,6 +29,11 @@ class GatewaySettings(RunStoreSettings):
     GATEWAY_MAX_IMAGE_PIXELS: Positive = Field(
         40_000_000, description="Decoded pixels of one image (bomb guard)."
     )
+    GATEWAY_MAX_REQUEST_PIXELS: Positive = Field(
+        80_000_000,
+        description="Decoded pixels of a request's images together (read from their "
+        "headers, before any is decoded).",
+    )
     GATEWAY_MAX_QUESTION_CHARS: Positive = Field(4000, description="Length of a question.")
     GATEWAY_MAX_CONTEXT_CHARS: Positive = Field(
         16_000,

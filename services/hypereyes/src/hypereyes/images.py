@@ -53,6 +53,19 @@ def content_hash(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def pixels(data: bytes) -> int | None:
+    """The image's pixel count, read from its header alone (None: not an allowed image;
+    `decode_image` says why). Costs no decoding, whatever the size."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data), formats=ALLOWED_FORMATS) as opened:
+                width, height = opened.size
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
+        return None
+    return width * height
+
+
 def decode_image(
     data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, max_bytes: int | None = None
 ) -> DecodedImage:
