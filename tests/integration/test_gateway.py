@@ -3,6 +3,7 @@ real clients — httpx for `/v1/ask`, the `openai` SDK for the OpenAI-compatible
 
 import asyncio
 import base64
+import io
 import json
 from collections.abc import AsyncIterator, Iterator
 from typing import Any
@@ -10,6 +11,7 @@ from typing import Any
 import httpx
 import openai
 import pytest
+from PIL import Image
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
@@ -159,6 +161,21 @@ async def test_concurrent_follow_ups_lose_nothing_and_a_busy_session_says_so(
     assert [run for _, run in stored["runs"]] == [first["id"], *(a["id"] for a in accepted)]
     assert len(stored["images"]) == 1 + len(accepted)
     # (A follow-up while a question runs: test_gateway_limits.py, whose policy is slow.)
+
+
+async def test_a_sessions_images_count_in_the_pixel_budget_of_its_follow_ups(
+    http: httpx.AsyncClient,
+) -> None:
+    out = io.BytesIO()
+    Image.new("1", (6000, 5000)).save(out, "PNG")  # 30 M pixels in a few kB
+    big = "data:image/png;base64," + base64.b64encode(out.getvalue()).decode()
+    first = await http.post("/v1/ask", json={"question": "What is it?", "images": [{"data": big}]})
+    assert first.status_code == 200, first.text
+    session = first.json()["session_id"]
+    follow = {"question": "And these?", "session_id": session, "images": [{"data": big}] * 2}
+    refused = await http.post("/v1/ask", json=follow)
+    assert refused.status_code == 422  # 90 M pixels for the run, over 80 M
+    assert "the run's images (a session's and this request's) are over" in refused.text
 
 
 async def test_runs_and_sessions_belong_to_their_key(hx: Stack, http: httpx.AsyncClient) -> None:

@@ -85,8 +85,11 @@ class Gateway:
         history = self._inputs.context(
             [*await self._earlier(session), *carried], param=ask.session_param
         )
-        new_images = await self._images_of(ask)
-        images = await self._stored(session) + new_images
+        stored = await self._stored(session)
+        # The run sees the session's images and the new ones: all within one pixel budget.
+        left = self._settings.GATEWAY_MAX_REQUEST_PIXELS - sum(pixels(d) or 0 for d in stored)
+        new_images = await self._images_of(ask, left)
+        images = stored + new_images
         await self._admission()
         run_id = f"run_{uuid.uuid4().hex}"
         _admit(
@@ -156,9 +159,8 @@ class Gateway:
         if session.runs and not await self._runs.finished([session.runs[-1][1]]):
             raise _busy(session.runs[-1][1])
 
-    async def _images_of(self, ask: Ask) -> list[bytes]:
-        """The request's images, checked one by one within their pixel budget together."""
-        left = self._settings.GATEWAY_MAX_REQUEST_PIXELS
+    async def _images_of(self, ask: Ask, left: int) -> list[bytes]:
+        """The request's images, checked one by one within `left` pixels together."""
         images = []
         for number, source in enumerate(ask.images):
             param = f"{ask.image_param}[{number}]"

@@ -89,8 +89,9 @@ class Inputs:
         if count > pixels_left and count <= self._settings.GATEWAY_MAX_IMAGE_PIXELS:
             total = self._settings.GATEWAY_MAX_REQUEST_PIXELS
             raise InputError(
-                f"{param}: with this image ({count:,} pixels) the request's images are over "
-                f"{total:,} pixels together; send fewer or smaller images",
+                f"{param}: with this image ({count:,} pixels) the run's images (a session's "
+                f"and this request's) are over {total:,} pixels together; send fewer or "
+                "smaller images, or start a new session",
                 param=param,
             )
         try:

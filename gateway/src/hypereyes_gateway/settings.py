@@ -31,8 +31,8 @@ class GatewaySettings(RunStoreSettings):
     )
     GATEWAY_MAX_REQUEST_PIXELS: Positive = Field(
         80_000_000,
-        description="Decoded pixels of a request's images together (read from their "
-        "headers, before any is decoded).",
+        description="Decoded pixels of a run's images together: a request's and its "
+        "session's (read from their headers, before any is decoded).",
     )
     GATEWAY_MAX_QUESTION_CHARS: Positive = Field(4000, description="Length of a question.")
     GATEWAY_MAX_CONTEXT_CHARS: Positive = Field(
