@@ -6,6 +6,7 @@ import base64
 import io
 import json
 from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -17,6 +18,7 @@ from redis.asyncio import Redis
 from demo.mosaics import HERE, MOSAICS
 from hypereyes_orchestrator.client import OrchestratorClient
 from tests.stack import Stack, stack
+from tests.waits import eventually
 
 MOSAIC = MOSAICS[0]  # two people
 
@@ -176,6 +178,39 @@ async def test_a_sessions_images_count_in_the_pixel_budget_of_its_follow_ups(
     refused = await http.post("/v1/ask", json=follow)
     assert refused.status_code == 422  # 90 M pixels for the run, over 80 M
     assert "the run's images (a session's and this request's) are over" in refused.text
+
+
+def rss_mb(pid: int) -> float:
+    status = Path(f"/proc/{pid}/status").read_text()
+    return (
+        int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmRSS")))
+        / 1024
+    )
+
+
+async def test_big_images_leave_no_memory_behind_in_the_gateway_or_the_worker(
+    hx: Stack, http: httpx.AsyncClient
+) -> None:
+    out = io.BytesIO()
+    Image.new("1", (6324, 6324)).save(out, "PNG")  # 40 M pixels (the per-image limit) in kB
+    big = {"data": "data:image/png;base64," + base64.b64encode(out.getvalue()).decode()}
+    worker, gateway = (p.popen.pid for p in hx.procs if p.name in ("orchestrator", "gateway"))
+    before = {pid: rss_mb(pid) for pid in (worker, gateway)}
+    body = {"question": "What is it?", "images": [big, big]}  # the run's budget: 80 M pixels
+    answers = await asyncio.gather(*(http.post("/v1/ask", json=body) for _ in range(4)))
+    assert [a.status_code for a in answers] == [200] * 4
+    # Each decoded image held 120 MB: 960 MB in all passed through each process. What they
+    # hold once the runs are over is what they held before, give or take.
+    growth: dict[int, float] = {}
+
+    async def released() -> bool:
+        growth.update({pid: rss_mb(pid) - mb for pid, mb in before.items()})
+        return all(grown < 150 for grown in growth.values())
+
+    try:
+        await eventually(released, timeout_s=20, what="the images' memory to be released")
+    except TimeoutError:
+        raise AssertionError(f"still held, MB over before: {growth}") from None
 
 
 async def test_runs_and_sessions_belong_to_their_key(hx: Stack, http: httpx.AsyncClient) -> None:

@@ -11,7 +11,7 @@ import binascii
 import re
 from collections.abc import Sequence
 
-from hypereyes.images import ImageError, decode_image, pixels
+from hypereyes.images import ImageError, decode_image, pixels, release_memory
 from hypereyes.protocol.actions import clean_text
 from hypereyes.protocol.prompts import follow_up
 from hypereyes_gateway import metrics
@@ -30,10 +30,16 @@ class InputError(ApiError):
         super().__init__(status, message, param=param, reason="invalid")
 
 
+DECODES_AT_ONCE = 2
+
+
 class Inputs:
     def __init__(self, settings: GatewaySettings, fetcher: ImageFetcher) -> None:
         self._settings = settings
         self._fetcher = fetcher
+        # Decoding checks an image whole: a 40 M-pixel one takes 120 MB while it runs, so
+        # however many clients send images at once, this process decodes two at a time.
+        self._decoding = asyncio.Semaphore(DECODES_AT_ONCE)
 
     def question(self, text: str, *, param: str = "question") -> str:
         question = clean_text(text).strip()
@@ -95,22 +101,27 @@ class Inputs:
                 param=param,
             )
         try:
-            decoded = await asyncio.to_thread(
-                decode_image, data, max_pixels=self._settings.GATEWAY_MAX_IMAGE_PIXELS
-            )
+            async with self._decoding:
+                width, height = await asyncio.to_thread(self._decoded_size, data)
         except ImageError as exc:
             raise InputError(f"{param}: {exc}", param=param) from None
-        long_side, short_side = (
-            max(decoded.width, decoded.height),
-            min(decoded.width, decoded.height),
-        )
-        if long_side > MAX_ASPECT_RATIO * short_side:
+        if max(width, height) > MAX_ASPECT_RATIO * min(width, height):
             raise InputError(
-                f"{param}: the image is {decoded.width}×{decoded.height}; one side may be at most "
+                f"{param}: the image is {width}×{height}; one side may be at most "
                 f"{MAX_ASPECT_RATIO} times the other",
                 param=param,
             )
         return data
+
+    def _decoded_size(self, data: bytes) -> tuple[int, int]:
+        """Decode the image whole (it must be readable to the end), keep only its size."""
+        try:
+            width, height = decode_image(
+                data, max_pixels=self._settings.GATEWAY_MAX_IMAGE_PIXELS
+            ).image.size
+        finally:
+            release_memory()  # the pixels are garbage already: give their memory back
+        return width, height
 
     def _base64(self, text: str, param: str) -> bytes:
         match = _DATA_URL.match(text)

@@ -4,6 +4,8 @@ Every function here is deterministic: the same input bytes give the same output 
 (for one Pillow version), so content hashes of derived images are stable cache keys.
 """
 
+import ctypes
+import ctypes.util
 import hashlib
 import io
 import math
@@ -11,7 +13,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from PIL import Image, ImageOps
+from PIL import Image, ImageOps, _imaging
 
 #: Formats accepted from clients and search backends (GIF: first frame only).
 ALLOWED_FORMATS = ("JPEG", "PNG", "WEBP", "GIF", "BMP")
@@ -23,6 +25,19 @@ EXIF_ORIENTATION = 0x0112
 CROP_MAX_SIDE = 1000
 SEARCH_THUMBNAIL_SIDE = 1024
 SEARCH_JPEG_QUALITY = 95
+
+
+def _libc() -> ctypes.CDLL | None:
+    """glibc, for `malloc_trim`; None elsewhere (musl, macOS): nothing to trim there."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+    except OSError:
+        return None
+    return libc if libc is not None and hasattr(libc, "malloc_trim") else None
+
+
+_LIBC = _libc()
 
 
 class ImageError(ValueError):
@@ -47,6 +62,16 @@ class DecodedImage:
     @property
     def height(self) -> int:
         return self.image.height
+
+
+def release_memory() -> None:
+    """Hand the memory of freed images back to the system. Large images leave hundreds of
+    MB in Pillow's block cache and in the C allocator's free lists otherwise, held by the
+    process long after the images are gone (measured: a worker at 878 MB after four runs
+    of two 40 M-pixel images had ended, from 87 MB)."""
+    _imaging.clear_cache()
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
 
 
 def content_hash(data: bytes) -> str:

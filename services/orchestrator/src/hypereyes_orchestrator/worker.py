@@ -31,6 +31,7 @@ from pydantic import ValidationError
 from redis.asyncio import Redis
 from redis.exceptions import RedisError, ResponseError
 
+from hypereyes.images import release_memory
 from hypereyes.imagestore import ImageStore
 from hypereyes_orchestrator import events, metrics
 from hypereyes_orchestrator.api import RunResult
@@ -157,6 +158,10 @@ class Worker:
             otel_context.detach(token)
             self._active.pop(active.run_id, None)
             self._freed.set()
+            # The run's images are garbage now; their memory goes back to the system (in a
+            # thread: trimming a large heap takes milliseconds).
+            with contextlib.suppress(RuntimeError):  # the executor is gone: shutting down
+                asyncio.get_running_loop().run_in_executor(None, release_memory)
 
     async def _run(self, active: _Active) -> None:
         started = await self._store.start(active.run_id, self.name)
