@@ -293,17 +293,23 @@ async def test_a_worker_runs_at_most_its_concurrency(
 ) -> None:
     workers(slow_script_sim, ORCH_CONCURRENCY=2)
     ids = [await client.submit(QUESTION, [image()]) for _ in range(4)]
-    peak = 0
 
     async def all_finished() -> bool:
-        nonlocal peak
-        infos = [await client.get(run_id) for run_id in ids]
-        peak = max(peak, sum(info.status == "running" for info in infos))
-        return all(info.result is not None for info in infos)
+        return all([(await client.get(run_id)).result is not None for run_id in ids])
 
     await eventually(all_finished, timeout_s=60, what="four runs")
-    assert peak == 2
-    assert [(await client.get(run_id)).status for run_id in ids] == ["completed"] * 4
+    infos = [await client.get(run_id) for run_id in ids]
+    assert [info.status for info in infos] == ["completed"] * 4
+    # The most runs at once, from when each started and ended (Redis's clock): reading
+    # their statuses one by one could see a run end and the next start as an overlap.
+    edges = sorted(
+        (moment, step)
+        for info in infos
+        for moment, step in ((info.started_at, 1), (info.finished_at, -1))
+        if moment is not None
+    )
+    running = [sum(step for _, step in edges[: n + 1]) for n in range(len(edges))]
+    assert max(running) == 2
 
 
 async def test_a_worker_that_lost_its_run_stops_and_the_run_is_finished_once(

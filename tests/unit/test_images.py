@@ -217,3 +217,16 @@ def test_every_mode_reaches_the_model_with_its_tones(mode: str, fmt: str, tolera
     difference = ImageChops.difference(decoded, shown)
     worst = max(_highest(difference.getchannel(band)) for band in "RGB")
     assert worst <= tolerance, f"{mode} as {fmt}: tones off by up to {worst}"
+
+
+def test_a_run_keeps_at_most_its_crop_source_of_an_image() -> None:
+    photo = Image.new("RGB", (4000, 3000))  # 12 M pixels: kept as it is, crops exact
+    assert images.crop_source(photo) is photo
+    huge = Image.effect_noise((6324, 6324), 40).convert("RGB")  # 40 M pixels
+    source = images.crop_source(huge)
+    assert source.width * source.height <= images.CROP_SOURCE_MAX_PIXELS
+    assert abs(source.width / source.height - 1) < 0.01  # the same picture, smaller
+    again = images.crop_source(huge)
+    assert source.tobytes() == again.tobytes()  # deterministic: a resumed run recuts alike
+    crop = images.crop_box(source, [0.25, 0.25, 0.75, 0.75])
+    assert max(crop.size) == images.CROP_MAX_SIDE  # crops are bounded by the protocol anyway

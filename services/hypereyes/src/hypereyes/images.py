@@ -23,6 +23,8 @@ QWEN3_VL_PIXELS_PER_TOKEN_SIDE = 32
 DEFAULT_MAX_VISUAL_TOKENS = 1200
 EXIF_ORIENTATION = 0x0112
 CROP_MAX_SIDE = 1000
+CROP_SOURCE_MAX_PIXELS = 16_000_000
+"""The most of an input image a run keeps to cut crops from (48 MB as RGB)."""
 SEARCH_THUMBNAIL_SIDE = 1024
 SEARCH_JPEG_QUALITY = 95
 
@@ -215,6 +217,19 @@ def crop_box(
     scale = max_side / long_side
     size = (max(1, round(crop.width * scale)), max(1, round(crop.height * scale)))
     return crop.resize(size, Image.Resampling.LANCZOS)
+
+
+def crop_source(image: Image.Image, *, max_pixels: int = CROP_SOURCE_MAX_PIXELS) -> Image.Image:
+    """What a run keeps of an input image to cut its crops from: the image itself, or past
+    `max_pixels` (a 16 M-pixel photo and beyond) the image downscaled to that (LANCZOS,
+    deterministic), so a run holds at most that much whatever it was sent. The crops of an
+    image within the bound are exactly the protocol's; beyond it they are cut from the
+    downscaled image (at most 1,000 px on their long side either way)."""
+    if image.width * image.height <= max_pixels:
+        return image
+    scale = math.sqrt(max_pixels / (image.width * image.height))
+    size = (max(1, math.floor(image.width * scale)), max(1, math.floor(image.height * scale)))
+    return image.resize(size, Image.Resampling.LANCZOS)
 
 
 def encode_png(image: Image.Image) -> bytes:

@@ -13,6 +13,7 @@ from PIL import Image
 from hypereyes.images import (
     DecodedImage,
     content_hash,
+    crop_source,
     decode_image,
     encode_png,
     fit_token_budget,
@@ -77,12 +78,14 @@ def restore(state: RunState, images: Sequence[bytes]) -> Parts:
     """Decode the inputs, recut the crops and encode every attached image: at a run's
     start, or byte-identical to then on resume. Raises ImageError for an input that
     can't be used. CPU-heavy: call it in a thread."""
-    decoded = [decode_image(data) for data in images]
-    state.registry.restore([d.image for d in decoded])
-    parts = {
-        image_id: input_part(data, d)
-        for image_id, data, d in zip(input_ids(state), images, decoded, strict=True)
-    }
+    parts: Parts = {}
+    sources: list[Image.Image] = []
+    for image_id, data in zip(input_ids(state), images, strict=True):
+        # One at a time: of each, only its budget-sized part and its crop source are kept.
+        decoded = decode_image(data)
+        parts[image_id] = input_part(data, decoded)
+        sources.append(crop_source(decoded.image))
+    state.registry.restore(sources)
     for image_id in (i for turn in state.trajectory for i in turn.attached):
         image = state.registry.get(image_id)
         if image is not None:

@@ -30,6 +30,7 @@ from hypereyes_orchestrator.state import RunState
 from hypereyes_orchestrator.tools import Round, run_round
 from hypereyes_search.client import SearchClient
 
+DECODES_AT_ONCE = 2
 CONTEXT_RESERVE = 4096
 """Tokens kept free for one observation: 3 crops of the 1,200-token budget and the text."""
 _tracer = trace.get_tracer(__name__)
@@ -83,6 +84,9 @@ class Engine:
     def __init__(self, policy: Policy, search: SearchClient) -> None:
         self._policy = policy
         self._search = search
+        # Decoding a run's inputs holds them whole (120 MB for a 40 M-pixel image) until
+        # they are cut down: however many runs start at once, two decode at a time.
+        self._decoding = asyncio.Semaphore(DECODES_AT_ONCE)
 
     async def run(
         self,
@@ -149,7 +153,8 @@ class Engine:
         state, registry = run.state, run.state.registry
         if registry.issued == 0:  # a fresh run: the inputs are img_0…
             registry.issued = registry.attached = len(images)
-        run.parts = await asyncio.to_thread(restore, state, images)
+        async with self._decoding:
+            run.parts = await asyncio.to_thread(restore, state, images)
         run.messages = conversation(state, run.parts)
 
     @staticmethod
