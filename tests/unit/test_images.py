@@ -4,7 +4,7 @@ import hashlib
 import io
 
 import pytest
-from PIL import Image, ImageChops
+from PIL import Image, ImageChops, PngImagePlugin
 
 from hypereyes import images
 from hypereyes.images import ImageError
@@ -79,6 +79,12 @@ def test_transparency_becomes_white() -> None:
     assert images.decode_image(data).image.getpixel((1, 1)) == (255, 255, 255)
 
 
+def _text_chunk(text: str) -> PngImagePlugin.PngInfo:
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Comment", text)
+    return info
+
+
 def test_only_bytes_every_decoder_shows_alike_are_plain() -> None:
     exif = Image.Exif()
     exif[0x0112] = 6
@@ -89,9 +95,14 @@ def test_only_bytes_every_decoder_shows_alike_are_plain() -> None:
         encode(Image.new("RGBA", (4, 4), (0, 0, 0, 0)), "PNG"),  # transparency
         encode(rgb.convert("L"), "PNG"),  # not RGB
         encode(rgb, "WEBP"),
+        # Metadata that would travel to the policy every turn: a comment, a PNG text chunk.
+        encode(rgb, "JPEG", comment=b"x" * 60_000),
+        encode(rgb, "PNG", pnginfo=_text_chunk("x" * 100_000)),
     ]
     assert [images.decode_image(d).plain for d in plain] == [True, True]
-    assert [images.decode_image(d).plain for d in not_plain] == [False] * 4
+    assert [images.decode_image(d).plain for d in not_plain] == [False] * 6
+    small = encode(rgb, "PNG", pnginfo=_text_chunk("a short caption"))
+    assert images.decode_image(small).plain  # a little metadata is no reason to re-encode
 
 
 @pytest.mark.parametrize("size", [(4000, 3000), (1920, 1080), (20000, 300), (40, 60000)])

@@ -22,6 +22,9 @@ DEFAULT_MAX_PIXELS = 40_000_000
 QWEN3_VL_PIXELS_PER_TOKEN_SIDE = 32
 DEFAULT_MAX_VISUAL_TOKENS = 1200
 EXIF_ORIENTATION = 0x0112
+PLAIN_METADATA_MAX_BYTES = 4096
+"""Past this much metadata an image is re-encoded rather than passed on as received: the
+bytes as received travel to the policy with every turn."""
 CROP_MAX_SIDE = 1000
 CROP_SOURCE_MAX_PIXELS = 16_000_000
 """The most of an input image a run keeps to cut crops from (48 MB as RGB)."""
@@ -139,7 +142,13 @@ def _plain(image: Image.Image) -> bool:
         and "transparency" not in image.info
         and getattr(image, "n_frames", 1) == 1
         and image.getexif().get(EXIF_ORIENTATION, 1) == 1
+        and _metadata_bytes(image.info) <= PLAIN_METADATA_MAX_BYTES
     )
+
+
+def _metadata_bytes(info: dict[str | tuple[int, int], object]) -> int:
+    """What the file carries besides pixels (EXIF, ICC, XMP, comments, PNG text chunks)."""
+    return sum(len(v) for v in info.values() if isinstance(v, str | bytes))
 
 
 _WIDE_GRAY = ("I", "I;16", "I;16L", "I;16B", "I;16N")
