@@ -131,6 +131,15 @@ async def test_a_follow_up_reuses_the_sessions_images_and_answers(
     assert request.question.startswith("Earlier in this conversation:\nQ: " + MOSAIC.question)
     assert f"A: {first['answer']}" in request.question
     assert request.question.endswith("Question: And who is on the right?")
+    # Earlier questions name the images they brought, and so does a follow-up's with new
+    # ones: "this one" stays with its picture.
+    assert "Q: " + MOSAIC.question + " (image img_0)\n" in request.question
+    photo = base64.b64encode((HERE / MOSAICS[1].file).read_bytes()).decode()
+    with_new = {**follow, "question": "And this one?", "images": [{"data": photo}]}
+    third = (await http.post("/v1/ask", json=with_new)).json()
+    assert (await runs.get(third["id"])).request.question.endswith(
+        "Question: And this one? (image img_1)"
+    )
 
 
 async def test_concurrent_follow_ups_lose_nothing_and_a_busy_session_says_so(

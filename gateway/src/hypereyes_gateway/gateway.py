@@ -17,7 +17,7 @@ from redis.asyncio import Redis
 
 from hypereyes.images import content_hash, pixels
 from hypereyes.imagestore import ImageStore
-from hypereyes.protocol.prompts import follow_up
+from hypereyes.protocol.prompts import follow_up, with_images
 from hypereyes_gateway import metrics
 from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
@@ -90,6 +90,10 @@ class Gateway:
         left = self._settings.GATEWAY_MAX_REQUEST_PIXELS - sum(pixels(d) or 0 for d in stored)
         new_images = await self._images_of(ask, left)
         images = stored + new_images
+        # A session's question names its own images (`img_N`…) in the context of what
+        # follows; the run asks it so too once the session had images before it.
+        named = with_images(question, len(stored), len(new_images))
+        asked = named if stored else question
         await self._admission()
         run_id = f"run_{uuid.uuid4().hex}"
         _admit(
@@ -103,12 +107,12 @@ class Gateway:
             # The session names the run before the run exists: a race is refused here,
             # before anything is queued, and a session never loses a question it accepted.
             session.images += [content_hash(data) for data in new_images]
-            session.runs.append((question, run_id))
+            session.runs.append((named, run_id))
             if not await self._sessions.save(session):
                 await self._limits.end_run(key_id, run_id)
                 raise _busy(None)
         await self._runs.submit(
-            follow_up(question, history), images, ask.options, run_id=run_id, metadata=metadata
+            follow_up(asked, history), images, ask.options, run_id=run_id, metadata=metadata
         )
         metrics.RUNS.labels(ask.api).inc()
         return run_id

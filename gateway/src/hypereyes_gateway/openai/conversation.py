@@ -1,12 +1,14 @@
 """A chat's messages as a run's question: the last user message is the question (its text
 parts) with the images of every user message (`image_url` parts: data URLs, or http(s)
 URLs the gateway fetches); earlier user and assistant messages become its context
-(`hypereyes.protocol.prompts.follow_up`). System and developer messages are not passed
-on: the policy's system prompt is the one it was trained with."""
+(`hypereyes.protocol.prompts.follow_up`), each user message naming the images it brought
+when they came in more than the last one (`with_images`). System and developer messages
+are not passed on: the policy's system prompt is the one it was trained with."""
 
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from hypereyes.protocol.prompts import with_images
 from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.openai.protocol import RequestMessage
@@ -27,16 +29,22 @@ def conversation(messages: Sequence[RequestMessage]) -> Conversation:
     if not turns or turns[-1].role != "user":
         raise ApiError(400, "the last message must be the user's question", param="messages")
     images = [_image(url) for m in turns if m.role == "user" for url in m.image_urls()]
+    # All images in the last message: the question as trained. Else each message names the
+    # images it brought, so "and this one?" stays with its picture.
+    named = len(turns[-1].image_urls()) < len(images)
     history: list[tuple[str, str]] = []
     asked: list[str] = []
-    for message in turns[:-1]:
+    seen = 0
+    for message in turns:
         if message.role == "user":
-            asked.append(message.text("\n"))
+            count = len(message.image_urls())
+            text = message.text("\n")
+            asked.append(with_images(text, seen, count) if named else text)
+            seen += count
         elif asked:
             history.append(("\n".join(asked), message.text("\n")))
             asked = []
-    question = "\n".join([*asked, turns[-1].text("\n")])
-    return Conversation(question, images, history)
+    return Conversation("\n".join(asked), images, history)
 
 
 def _image(url: str) -> ImageInput:

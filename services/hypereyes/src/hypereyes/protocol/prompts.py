@@ -1,7 +1,7 @@
 """The paper's prompt templates (appendix "Prompt Templates"), verbatim from its text.
 
 The files in `prompts/` are copied byte for byte out of the paper's source, so a reader
-can diff them against it; `tests/unit/test_protocol_prompts.py` does.
+can diff them against it; `tests/unit/test_protocol.py` does.
 """
 
 from collections.abc import Sequence
@@ -32,6 +32,16 @@ def judge_prompt(question: str, response: str, correct_answer: str) -> str:
     return _read("judge.txt").format(
         question=question, response=response, correct_answer=correct_answer
     )
+
+
+def with_images(text: str, first: int, count: int) -> str:
+    """A message's text naming the images it came with (`img_{first}`…), for a question
+    asked over several messages: which picture "this one" is stays with its words. (The
+    input images are `img_0`… in the order they came, as the system prompt names them.)"""
+    if count == 0:
+        return text
+    ids = ", ".join(f"img_{n}" for n in range(first, first + count))
+    return f"{text} ({'image' if count == 1 else 'images'} {ids})"
 
 
 def follow_up(question: str, history: Sequence[tuple[str, str]]) -> str:
