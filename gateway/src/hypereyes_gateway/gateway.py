@@ -69,6 +69,7 @@ class Gateway:
             redis,
             rpm=settings.GATEWAY_RATE_LIMIT_RPM,
             max_runs=settings.GATEWAY_MAX_CONCURRENT_RUNS,
+            max_pixels=settings.GATEWAY_MAX_KEY_PIXELS,
             run_ttl_s=settings.ORCH_RUN_TTL_S,
         )
 
@@ -96,11 +97,11 @@ class Gateway:
         asked = named if stored else question
         await self._admission()
         run_id = f"run_{uuid.uuid4().hex}"
-        _admit(
-            await self._limits.start_run(key_id, run_id, self._runs.finished),
-            "concurrency",
-            "runs at once",
-        )
+        run_pixels = sum(pixels(data) or 0 for data in images)
+        decision = await self._limits.start_run(key_id, run_id, run_pixels, self._runs.finished)
+        if decision.limit == "pixels":
+            _admit(decision, "pixels", "images in flight (decoded pixels of its runs together)")
+        _admit(decision, "concurrency", "runs at once")
         metadata = {"key": key_id, "api": ask.api}
         if ask.keep_session:
             metadata["session_id"] = session.id

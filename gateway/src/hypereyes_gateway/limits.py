@@ -7,7 +7,8 @@
   run holds its slot until it ends — finished, failed, cancelled, or expired from the
   store — however long it waits in the queue: the caller prunes the ended ones first. The
   scores are when a run's record expires (the run store's TTL), so an entry is dropped
-  with the run it names, never before.
+  with the run it names, never before. `hx:limit:pixels:{key}` holds each of those runs'
+  decoded pixels: a key's runs in flight hold at most `max_pixels` together.
 """
 
 import math
@@ -21,6 +22,7 @@ from hypereyes.redis_client import LUA_NOW_MS
 
 RPM_KEY = "hx:limit:rpm:"
 RUNS_KEY = "hx:limit:runs:"
+PIXELS_KEY = "hx:limit:pixels:"
 
 # KEYS: rpm key. ARGV: interval ms, burst. → {1, 0} allowed | {0, retry-after ms}
 _RATE = (
@@ -36,15 +38,28 @@ return {1, 0}
 """
 )
 
-# KEYS: runs key. ARGV: max, run id, the run record's TTL ms, retry ms. → {1, 0} | {0, retry}
+# KEYS: runs, pixels. ARGV: max runs, run id, the run record's TTL ms, retry ms, the run's
+# pixels, max pixels. → {1, 0} | {0, retry, 'runs' | 'pixels'}
 _RUNS = (
     LUA_NOW_MS
     + """
+for _, gone in ipairs(redis.call('ZRANGEBYSCORE', KEYS[1], '-inf', now)) do
+  redis.call('HDEL', KEYS[2], gone)
+end
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now)
-if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then return {0, tonumber(ARGV[4])} end
+if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then
+  return {0, tonumber(ARGV[4]), 'runs'}
+end
+local held = 0
+for _, pixels in ipairs(redis.call('HVALS', KEYS[2])) do held = held + tonumber(pixels) end
+if held > 0 and held + tonumber(ARGV[5]) > tonumber(ARGV[6]) then
+  return {0, tonumber(ARGV[4]), 'pixels'}
+end
 local expires = now + tonumber(ARGV[3])
 redis.call('ZADD', KEYS[1], expires, ARGV[2])
+redis.call('HSET', KEYS[2], ARGV[2], ARGV[5])
 redis.call('PEXPIREAT', KEYS[1], expires)
+redis.call('PEXPIREAT', KEYS[2], expires)
 return {1, 0}
 """
 )
@@ -57,18 +72,25 @@ class Decision:
     allowed: bool
     retry_after_s: int = 0
     """Whole seconds, for the `Retry-After` header."""
+    limit: str | None = None
+    """Which of a key's run limits refused: `runs` (at once) or `pixels` (in flight)."""
 
 
-def _decision(reply: list[int]) -> Decision:
-    return Decision(bool(reply[0]), math.ceil(int(reply[1]) / 1000))
+def _decision(reply: list[Any]) -> Decision:
+    limit = reply[2].decode() if len(reply) > 2 else None
+    return Decision(bool(reply[0]), math.ceil(int(reply[1]) / 1000), limit)
 
 
 class Limits:
-    def __init__(self, redis: "Redis", *, rpm: int, max_runs: int, run_ttl_s: int) -> None:
-        """`run_ttl_s`: how long the run store keeps a run (`ORCH_RUN_TTL_S`)."""
+    def __init__(
+        self, redis: "Redis", *, rpm: int, max_runs: int, max_pixels: int, run_ttl_s: int
+    ) -> None:
+        """`max_pixels`: what a key's runs in flight may decode together; `run_ttl_s`: how
+        long the run store keeps a run (`ORCH_RUN_TTL_S`)."""
         self._redis = redis
         self._rpm = rpm
         self._max_runs = max_runs
+        self._max_pixels = max_pixels
         self._run_ttl_ms = run_ttl_s * 1000
         self._rate = redis.register_script(_RATE)
         self._runs = redis.register_script(_RUNS)
@@ -82,18 +104,31 @@ class Limits:
         self,
         key_id: str,
         run_id: str,
+        pixels: int,
         finished: Callable[[list[str]], Awaitable[set[str]]],
     ) -> Decision:
-        """Take one of the key's run slots for `run_id`, until it ends; `finished` says which
-        of the key's runs have ended (or no longer exist), to free their slots first."""
+        """Take one of the key's run slots for `run_id` (whose images decode to `pixels`),
+        until it ends; `finished` says which of the key's runs have ended (or no longer
+        exist), to free their slots first. A key's first run is never refused its pixels:
+        the gateway bounds one run's already."""
         key = RUNS_KEY + key_id
         stored: list[Any] = await self._redis.zrange(key, 0, -1)
         members = [m.decode() for m in stored]
         done = await finished(members) if members else set()
-        if done:
-            await self._redis.zrem(key, *done)
-        args: list[str | int] = [self._max_runs, run_id, self._run_ttl_ms, RETRY_MS]
-        return _decision(await self._runs(keys=[key], args=args))
+        for run in done:
+            await self.end_run(key_id, run)
+        args: list[str | int] = [
+            self._max_runs,
+            run_id,
+            self._run_ttl_ms,
+            RETRY_MS,
+            pixels,
+            self._max_pixels,
+        ]
+        return _decision(await self._runs(keys=[key, PIXELS_KEY + key_id], args=args))
 
     async def end_run(self, key_id: str, run_id: str) -> None:
-        await self._redis.zrem(RUNS_KEY + key_id, run_id)
+        async with self._redis.pipeline(transaction=True) as pipe:
+            pipe.zrem(RUNS_KEY + key_id, run_id)
+            pipe.hdel(PIXELS_KEY + key_id, run_id)
+            await pipe.execute()

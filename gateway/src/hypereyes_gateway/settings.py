@@ -34,6 +34,11 @@ class GatewaySettings(RunStoreSettings):
         description="Decoded pixels of a run's images together: a request's and its "
         "session's (read from their headers, before any is decoded).",
     )
+    GATEWAY_MAX_KEY_PIXELS: Positive = Field(
+        320_000_000,
+        description="Decoded pixels of one API key's runs in flight together (queued or "
+        "running, all gateway replicas together).",
+    )
     GATEWAY_MAX_QUESTION_CHARS: Positive = Field(4000, description="Length of a question.")
     GATEWAY_MAX_CONTEXT_CHARS: Positive = Field(
         16_000,
