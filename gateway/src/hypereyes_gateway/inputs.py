@@ -31,6 +31,8 @@ class InputError(ApiError):
 
 
 DECODES_AT_ONCE = 2
+RELEASE_AFTER_PIXELS = 4_000_000
+"""Images this large leave enough freed memory behind to hand back at once."""
 
 
 class Inputs:
@@ -115,12 +117,11 @@ class Inputs:
 
     def _decoded_size(self, data: bytes) -> tuple[int, int]:
         """Decode the image whole (it must be readable to the end), keep only its size."""
-        try:
-            width, height = decode_image(
-                data, max_pixels=self._settings.GATEWAY_MAX_IMAGE_PIXELS
-            ).image.size
-        finally:
-            release_memory()  # the pixels are garbage already: give their memory back
+        width, height = decode_image(
+            data, max_pixels=self._settings.GATEWAY_MAX_IMAGE_PIXELS
+        ).image.size
+        if width * height >= RELEASE_AFTER_PIXELS:
+            release_memory()  # its pixels are garbage already: give their memory back
         return width, height
 
     def _base64(self, text: str, param: str) -> bytes:
