@@ -27,7 +27,7 @@ log = logging.getLogger("hypereyes_gateway")
 
 def _parts(settings: GatewaySettings) -> Parts:
     keys = KeyRing.load(settings.HYPEREYES_API_KEYS, settings.HYPEREYES_API_KEYS_FILE)
-    redis = create_redis(settings)
+    redis = create_redis(settings, name="hypereyes-gateway")
     fetcher = ImageFetcher(
         max_bytes=settings.GATEWAY_MAX_IMAGE_BYTES,
         timeout_s=settings.GATEWAY_FETCH_TIMEOUT_S,

@@ -12,6 +12,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from redis.exceptions import RedisError
 from starlette.exceptions import HTTPException
 
 from hypereyes import errors as common
@@ -97,6 +98,13 @@ def install(app: FastAPI) -> None:
         message, param = validation_message(exc.errors())
         metrics.REJECTED.labels("invalid").inc()
         return respond(request, ApiError(422, message, param=param))
+
+    @app.exception_handler(RedisError)
+    async def _redis(request: Request, exc: RedisError) -> JSONResponse:
+        # The pool momentarily exhausted, or Redis away: a refusal to retry, not a failure.
+        metrics.REJECTED.labels("unavailable").inc()
+        message = f"the service's store is busy or unreachable ({type(exc).__name__}); retry"
+        return respond(request, ApiError(503, message, headers={"Retry-After": "2"}))
 
     @app.exception_handler(HTTPException)
     async def _http(request: Request, exc: HTTPException) -> JSONResponse:

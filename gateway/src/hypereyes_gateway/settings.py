@@ -12,6 +12,11 @@ Positive = Annotated[int, Field(ge=1)]
 
 class GatewaySettings(RunStoreSettings):
     PORT: Annotated[int, Field(ge=1, le=65535)] = 8080
+    REDIS_MAX_CONNECTIONS: Annotated[int, Field(ge=2)] = Field(
+        16,
+        description="Connections in the gateway's Redis pool: every client it serves shares "
+        "them (one follows all their runs' events; the rest serve short commands).",
+    )
     HYPEREYES_API_KEYS: str = Field(
         "", description="Comma-separated sha256 hex digests of the accepted API keys."
     )

@@ -7,6 +7,7 @@ from collections.abc import AsyncIterator
 
 from fastapi import APIRouter, Depends
 from fastapi.sse import EventSourceResponse
+from redis.exceptions import RedisError
 
 from hypereyes.openai_chat import Delta, ModelCard, ModelList, OpenAIError, OpenAIErrorResponse
 from hypereyes_gateway import sse, steps
@@ -18,6 +19,7 @@ from hypereyes_gateway.openai.conversation import conversation
 from hypereyes_gateway.openai.protocol import ChatRequest, Chunk, Completion
 from hypereyes_gateway.openapi import event_stream, openai_errors
 from hypereyes_orchestrator.api import RunInfo, RunOptions
+from hypereyes_orchestrator.client import TooSlow
 
 # A body without a Content-Type is read as JSON, as it always was here (the SDK sends one).
 router = APIRouter(prefix="/v1", tags=["OpenAI"], strict_content_type=False)
@@ -92,13 +94,21 @@ async def _stream(
 ) -> AsyncIterator[bytes]:
     yield _frame(completion.chunk(Delta(role="assistant", content="")))
     run_id = completion.run_id
-    async for event in sse.with_keepalive(gateway.events(key_id, run_id)):
-        if isinstance(event, bytes):
-            yield event
-            continue
-        text = steps.describe(event)
-        if text:
-            yield _frame(completion.chunk(Delta(reasoning_content=text)))
+    try:
+        async for event in sse.with_keepalive(gateway.events(key_id, run_id)):
+            if isinstance(event, bytes):
+                yield event
+                continue
+            text = steps.describe(event)
+            if text:
+                yield _frame(completion.chunk(Delta(reasoning_content=text)))
+    except (TooSlow, RedisError) as exc:  # the stream has begun: the error is its last event
+        why = "read too slowly" if isinstance(exc, TooSlow) else "lost the service's store"
+        message = f"the stream {why}; the run goes on: read it at /v1/runs/{run_id}"
+        error = OpenAIError(message=message, type="server_error")
+        yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
+        yield sse.done()
+        return
     await gateway.release(key_id, run_id)
     try:
         result = finished(await gateway.info(key_id, run_id))

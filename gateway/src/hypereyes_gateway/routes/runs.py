@@ -5,12 +5,14 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response
 from fastapi.sse import EventSourceResponse
+from redis.exceptions import RedisError
 
 from hypereyes_gateway import metrics, sse
 from hypereyes_gateway.api import AskResponse
 from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openapi import errors, run_event_stream
+from hypereyes_orchestrator.client import TooSlow
 from hypereyes_orchestrator.events import EventId, RunFinished
 
 router = APIRouter(prefix="/v1/runs/{run_id}", tags=["runs"])
@@ -83,5 +85,24 @@ async def stream(
             info = await gateway.info(key_id, run_id)
             finished = AskResponse.of(info, trajectory=trajectory).model_dump(exclude_none=True)
             yield sse.frame(event.type, finished, id=event.id)
+    except (TooSlow, RedisError) as exc:  # the stream has begun: its last event says so
+        yield sse.frame(STREAM_ERROR, _cut_off(run_id, exc))
     finally:
         metrics.STREAMS.dec()
+
+
+STREAM_ERROR = "stream.error"
+"""The last event of a stream cut off before its run ended; the run goes on."""
+
+
+def _cut_off(run_id: str, exc: Exception) -> dict[str, str]:
+    why = (
+        "this client read the run's events too slowly"
+        if isinstance(exc, TooSlow)
+        else f"the service's store failed ({type(exc).__name__})"
+    )
+    return {
+        "message": f"{why}; the run goes on: resume with GET /v1/runs/{run_id}/events "
+        "and the last event id received as Last-Event-ID",
+        "run_id": run_id,
+    }

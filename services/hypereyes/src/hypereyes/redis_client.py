@@ -5,12 +5,13 @@ from redis.asyncio import BlockingConnectionPool, Redis
 from hypereyes.settings import ServiceSettings
 
 
-def create_redis(settings: ServiceSettings) -> "Redis":
+def create_redis(settings: ServiceSettings, *, name: str | None = None) -> "Redis":
     """A client whose pool never opens more than `REDIS_MAX_CONNECTIONS` connections.
 
     A caller that finds the pool exhausted waits up to `REDIS_POOL_TIMEOUT_S` instead of
     opening one more connection, so a burst can't exhaust the server's connection limit.
     Responses are bytes (image data lives in Redis too), so decode where text is expected.
+    `name` names its connections in Redis's `CLIENT LIST` (which service holds how many).
     """
     pool = BlockingConnectionPool.from_url(
         settings.REDIS_URL,
@@ -19,6 +20,7 @@ def create_redis(settings: ServiceSettings) -> "Redis":
         socket_timeout=settings.REDIS_SOCKET_TIMEOUT_S,
         socket_connect_timeout=settings.REDIS_SOCKET_TIMEOUT_S,
         health_check_interval=30,
+        client_name=name,
     )
     return Redis(connection_pool=pool)
 

@@ -24,7 +24,7 @@ log = logging.getLogger("hypereyes_orchestrator")
 
 
 def create_app(settings: OrchestratorSettings) -> FastAPI:
-    redis = create_redis(settings)
+    redis = create_redis(settings, name="hypereyes-orchestrator")
     policy = PolicyClient(settings)
     search = SearchClient(settings.SEARCH_URL)
     worker = Worker(settings, redis, Engine(policy, search))

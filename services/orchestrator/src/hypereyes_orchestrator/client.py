@@ -18,8 +18,9 @@ from opentelemetry import propagate
 from redis.asyncio import Redis
 
 from hypereyes.imagestore import ImageStore
-from hypereyes_orchestrator.api import FINAL_STATUSES, RunInfo, RunOptions, RunRequest, RunResult
+from hypereyes_orchestrator.api import RunInfo, RunOptions, RunRequest, RunResult
 from hypereyes_orchestrator.events import RunEvent, is_event_id
+from hypereyes_orchestrator.follow import EventHub, TooSlow
 from hypereyes_orchestrator.store import (
     RUN_ID,
     RUN_TTL_S,
@@ -29,7 +30,7 @@ from hypereyes_orchestrator.store import (
     RunStore,
 )
 
-__all__ = ["Backlog", "Cancelled", "OrchestratorClient", "RunNotFound"]
+__all__ = ["Backlog", "Cancelled", "OrchestratorClient", "RunNotFound", "TooSlow"]
 
 
 class OrchestratorClient:
@@ -37,6 +38,7 @@ class OrchestratorClient:
         """`ttl_s`: how long a run, its events and its images are kept (`ORCH_RUN_TTL_S`)."""
         self._store = RunStore(redis, ttl_s=ttl_s)
         self._images = ImageStore(redis, ttl_s=ttl_s)
+        self._hub = EventHub(self._store)
 
     async def submit(
         self,
@@ -67,33 +69,16 @@ class OrchestratorClient:
     async def get(self, run_id: str) -> RunInfo:
         return await self._store.info(run_id)
 
-    async def events(
-        self, run_id: str, after: str = "0-0", *, poll_ms: int = 1000
-    ) -> AsyncIterator[RunEvent]:
+    async def events(self, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
         """The run's events after the event id `after` (all of them by default), as they
         come, until `run.finished`; at once nothing more for a finished run whose
-        `run.finished` is at or before `after`. Raises RunNotFound for a run that doesn't
-        exist."""
+        `run.finished` is at or before `after`. Every caller in this process shares one
+        blocking reader (`follow`). Raises RunNotFound for a run that doesn't exist, and
+        `TooSlow` when the caller fell a buffer behind (resume from the last id taken)."""
         if not is_event_id(after):
             raise ValueError("`after` is an event id such as 1765700000000-0")
-        waits = False  # the first read doesn't wait: a finished run's stream ends at once
-        finished = False
-        while True:
-            batch = await self._store.events(
-                run_id, after, block_ms=poll_ms if waits and not finished else None
-            )
-            for event in batch.events:
-                yield event
-            if batch.ended or (finished and batch.last == after):
-                return
-            if batch.last == after:  # nothing new: is anything more to come?
-                status = await self._store.status(run_id)
-                if status is None:
-                    raise RunNotFound(run_id)
-                # Its last events are in the stream by now (one script writes them and the
-                # status): read on without waiting, and end when nothing more is there.
-                finished = status in FINAL_STATUSES
-            after, waits = batch.last, True
+        async for event in self._hub.follow(run_id, after):
+            yield event
 
     async def wait(self, run_id: str) -> RunResult:
         """Follow the run to its end and return its result (wrap it in a timeout)."""

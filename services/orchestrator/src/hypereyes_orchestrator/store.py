@@ -286,7 +286,7 @@ class RunStore:
         last, ended = after, False
         for entry, fields in reply[0][1] if reply else []:
             last = entry.decode()
-            event = _event(last, fields)
+            event = decode_event(last, fields)
             if event is not None:
                 events.append(event)
             if fields.get(b"type") == b"run.finished":
@@ -507,7 +507,8 @@ def _claim(answer: Any) -> Claim:
     return _CLAIMS[int(answer)]
 
 
-def _event(entry: str, fields: dict[bytes, bytes]) -> RunEvent | None:
+def decode_event(entry: str, fields: dict[bytes, bytes]) -> RunEvent | None:
+    """An entry of a run's event stream as its event; None for one that isn't ours."""
     try:
         return RunEvent(id=entry, data=EVENT.validate_json(fields[b"data"]))
     except (KeyError, ValidationError):

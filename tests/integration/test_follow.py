@@ -1,0 +1,126 @@
+"""Following many runs over one connection (`hypereyes_orchestrator.follow`), on a real
+Redis: every follower gets every event once, in order, from wherever it starts; the
+process's connections don't grow with its followers; a follower too slow for its buffer
+is cut off, and resumes without a gap."""
+
+import asyncio
+from collections.abc import AsyncIterator
+
+import pytest
+import redis
+from redis.asyncio import BlockingConnectionPool, Redis
+
+from hypereyes_orchestrator import events
+from hypereyes_orchestrator.follow import EventHub, TooSlow
+from hypereyes_orchestrator.store import RunStore, events_key, run_key
+from tests.waits import eventually
+
+
+@pytest.fixture
+async def store(redis_sync: redis.Redis, redis_url: str) -> AsyncIterator[RunStore]:
+    # As the services make theirs: a few connections, callers wait for one.
+    pool = BlockingConnectionPool.from_url(redis_url, max_connections=8, timeout=10)
+    connection = Redis(connection_pool=pool)
+    yield RunStore(connection)
+    await connection.aclose()
+
+
+async def running(store: RunStore, run_id: str) -> None:
+    await store.redis.hset(run_key(run_id), mapping={"status": "running", "request": "{}"})
+
+
+async def write(store: RunStore, run_id: str, event: events.Event) -> str:
+    """As the worker's EMIT and FINISH scripts write them."""
+    fields = {"type": event.type, "data": event.model_dump_json()}
+    entry = await store.redis.xadd(events_key(run_id), fields)  # type: ignore[arg-type]
+    if isinstance(event, events.RunFinished):
+        await store.redis.hset(run_key(run_id), "status", event.status)
+    return entry.decode() if isinstance(entry, bytes) else str(entry)
+
+
+def finished() -> events.RunFinished:
+    result = events.RunFinished.model_validate(
+        {
+            "status": "completed",
+            "usage": {},
+            "tool_rounds": 0,
+            "tool_invocations": 0,
+            "images": 0,
+            "latency_ms": {"total_ms": 1, "policy_ms": 1, "tools_ms": 0, "overhead_ms": 0},
+        }
+    )
+    return result
+
+
+async def collect(hub: EventHub, run_id: str, after: str = "0-0") -> list[str]:
+    return [event.id async for event in hub.follow(run_id, after)]
+
+
+async def test_many_followers_share_one_reader_and_each_gets_every_event_once(
+    store: RunStore, redis_sync: redis.Redis
+) -> None:
+    hub = EventHub(store)
+    runs = [f"run_{n}" for n in range(20)]
+    for run_id in runs:
+        await running(store, run_id)
+    early = {run_id: await write(store, run_id, events.TurnStarted(turn=0)) for run_id in runs}
+    baseline = len(redis_sync.client_list())
+    # 500 followers: 25 per run, some from the start, some from the entry written so far.
+    followers = [
+        asyncio.create_task(collect(hub, run_id, "0-0" if n % 2 else early[run_id]))
+        for run_id in runs
+        for n in range(25)
+    ]
+
+    async def all_following() -> bool:
+        return hub.followed == len(runs)
+
+    await eventually(all_following, timeout_s=10, what="every run followed")
+    written = {run_id: [early[run_id]] for run_id in runs}
+    for turn in range(1, 4):
+        for run_id in runs:
+            written[run_id].append(await write(store, run_id, events.TurnStarted(turn=turn)))
+    for run_id in runs:
+        written[run_id].append(await write(store, run_id, finished()))
+    got = await asyncio.wait_for(asyncio.gather(*followers), timeout=30)
+    for n, ids in enumerate(got):
+        run_id, from_start = runs[n // 25], (n % 25) % 2 == 1
+        assert ids == (written[run_id] if from_start else written[run_id][1:])
+    # The followers added no connection of their own: the pool's few, whatever their number.
+    assert len(redis_sync.client_list()) - baseline <= 8
+    assert hub.followed == 0
+
+
+async def test_a_finished_run_ends_at_once_wherever_it_is_resumed(store: RunStore) -> None:
+    hub = EventHub(store)
+    await running(store, "run_done")
+    first = await write(store, "run_done", events.TurnStarted(turn=0))
+    last = await write(store, "run_done", finished())
+    assert await collect(hub, "run_done") == [first, last]
+    assert await collect(hub, "run_done", first) == [last]
+    assert await collect(hub, "run_done", last) == []
+    assert await collect(hub, "run_done", "18446744073709551615-0") == []
+
+
+async def test_a_follower_too_slow_for_its_buffer_is_cut_off_and_resumes_without_a_gap(
+    store: RunStore,
+) -> None:
+    hub = EventHub(store, buffer=2)
+    await running(store, "run_slow")
+    following = hub.follow("run_slow", "0-0")
+    written = [await write(store, "run_slow", events.TurnStarted(turn=0))]
+    taken = [(await anext(following)).id]  # then it stops reading while the run goes on
+
+    async def queued() -> bool:
+        return hub.followed == 1
+
+    await eventually(queued, timeout_s=10, what="the run followed")
+    for turn in range(1, 5):
+        written.append(await write(store, "run_slow", events.TurnStarted(turn=turn)))
+    written.append(await write(store, "run_slow", finished()))
+    with pytest.raises(TooSlow):
+        async with asyncio.timeout(10):
+            async for event in following:
+                taken.append(event.id)
+    resumed = await collect(hub, "run_slow", taken[-1])
+    assert taken + resumed == written
