@@ -65,7 +65,7 @@ def _signer(settings: SearchSettings) -> ImageURLSigner:
 
 
 def _build(settings: SearchSettings) -> _State:
-    redis = create_redis(settings)
+    redis = create_redis(settings, name="hypereyes-search")
     limiter = InflightLimiter(
         redis,
         limit=settings.SEARCH_MAX_INFLIGHT,
