@@ -63,7 +63,7 @@ async def test_limits_answer_429_with_retry_after_and_queue_nothing(
         await eventually(waiting, timeout_s=30, what="the second run to wait")
         full = await http.post("/v1/ask", json=body, headers=two)
         assert full.status_code == 429 and "busy" in full.json()["error"]["message"]
-        assert full.headers["retry-after"] == "5"
+        assert int(full.headers["retry-after"]) >= 1
         # Key two's third request this minute is its last; the fourth is refused by its
         # rate, before its body is even looked at.
         assert (await http.post("/v1/ask", json={"question": ""}, headers=two)).status_code == 422

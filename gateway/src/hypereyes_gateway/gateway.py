@@ -9,6 +9,7 @@ and the key's concurrent runs are within bounds), and only then is anything stor
 queued. A refusal at any step leaves nothing behind.
 """
 
+import math
 import uuid
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ from hypereyes_gateway.limits import Decision, Limits
 from hypereyes_gateway.sessions import Session, Sessions
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.api import RunInfo, RunOptions
-from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
+from hypereyes_orchestrator.client import Backlog, OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.events import RunEvent
 
 ImageSource = ImageInput | tuple[str, bytes]
@@ -95,7 +96,7 @@ class Gateway:
         # follows; the run asks it so too once the session had images before it.
         named = with_images(question, len(stored), len(new_images))
         asked = named if stored else question
-        await self._admission()
+        await self._admission(ask.options.timeout_s)
         run_id = f"run_{uuid.uuid4().hex}"
         run_pixels = sum(pixels(data) or 0 for data in images)
         decision = await self._limits.start_run(key_id, run_id, run_pixels, self._runs.finished)
@@ -205,7 +206,7 @@ class Gateway:
             images.append(data)
         return images
 
-    async def _admission(self) -> None:
+    async def _admission(self, timeout_s: float) -> None:
         if not await self._runs.workers():
             raise ApiError(
                 503,
@@ -213,14 +214,40 @@ class Gateway:
                 headers={"Retry-After": "5"},
                 reason="no_worker",
             )
-        backlog = await self._runs.backlog()
-        if backlog.waiting >= self._settings.GATEWAY_MAX_BACKLOG:
-            raise ApiError(
-                429,
-                f"the service is busy ({backlog.waiting} runs waiting); retry later",
-                headers={"Retry-After": "5"},
-                reason="backlog",
-            )
+        refusal = admit(await self._runs.backlog(), self._settings.GATEWAY_MAX_BACKLOG, timeout_s)
+        if refusal is not None:
+            raise refusal
+
+
+def admit(backlog: Backlog, max_backlog: int, timeout_s: float) -> ApiError | None:
+    """Whether a run may join the queue: not past the backlog's bound, and not when, at the
+    pace runs have been ending, it would wait for a worker longer than its own timeout (it
+    would only time out later). `Retry-After` is when the queue will have drained enough at
+    that pace (5 s without a pace to go by)."""
+    wait_s = backlog.wait_s()
+    if backlog.waiting >= max_backlog:
+        over = backlog.waiting - max_backlog + 1
+        retry = over / backlog.drain_per_s if backlog.drain_per_s > 0 else 5
+        return ApiError(
+            429,
+            f"the service is busy ({backlog.waiting} runs waiting); retry in {_whole(retry)} s",
+            headers={"Retry-After": str(_whole(retry))},
+            reason="backlog",
+        )
+    if wait_s is not None and wait_s > timeout_s:
+        retry = wait_s - timeout_s
+        return ApiError(
+            429,
+            f"the queue would hold this run about {wait_s:.0f} s, past its timeout_s of "
+            f"{timeout_s:g} s; retry in {_whole(retry)} s, or allow a longer timeout_s",
+            headers={"Retry-After": str(_whole(retry))},
+            reason="deadline",
+        )
+    return None
+
+
+def _whole(seconds: float) -> int:
+    return max(1, min(300, math.ceil(seconds)))
 
 
 def _busy(running: str | None) -> ApiError:

@@ -51,9 +51,16 @@ def events_key(run_id: str) -> str:
     return f"hx:run:{run_id}:events"
 
 
+FINISHED = "hx:runs:finished:"
+"""Runs ended, counted per 10-second bucket (`{FINISHED}{ms // BUCKET_MS}`): the queue's
+drain rate, for admission."""
+BUCKET_MS = 10_000
+DRAIN_WINDOW_MS = 60_000
+
 # KEYS: run, stream, events. ARGV[a…]: group, status, result, event data, ttl, events cap
 _FINISH = (
     LUA_NOW_MS
+    + f"local FINISHED, BUCKET_MS, DRAIN_WINDOW_MS = '{FINISHED}', {BUCKET_MS}, {DRAIN_WINDOW_MS}\n"
     + """
 local function finish(a)
   local entry = redis.call('HGET', KEYS[1], 'entry')
@@ -65,6 +72,9 @@ local function finish(a)
              'type', 'run.finished', 'data', ARGV[a + 3])
   redis.call('EXPIRE', KEYS[1], ARGV[a + 4])
   redis.call('EXPIRE', KEYS[3], ARGV[a + 4])
+  local done = FINISHED .. math.floor(now / BUCKET_MS)
+  redis.call('INCR', done)
+  redis.call('PEXPIRE', done, DRAIN_WINDOW_MS + 2 * BUCKET_MS)
 end
 """
 )
@@ -172,6 +182,13 @@ class Backlog(BaseModel):
     """Submitted, not yet delivered to a worker."""
     running: int
     """Delivered to a worker, not finished."""
+    drain_per_s: float = 0.0
+    """Runs ended per second over the last minute (all workers): how fast the queue moves."""
+
+    def wait_s(self) -> float | None:
+        """How long a run queued now would wait for a worker, at the recent pace; None
+        with no pace to go by (nothing ended in the last minute)."""
+        return self.waiting / self.drain_per_s if self.drain_per_s > 0 else None
 
 
 Claim = Literal["held", "cancel", "lost"]
@@ -336,12 +353,24 @@ class RunStore:
 
     async def backlog(self) -> Backlog:
         """The queue's depth, for admission control and autoscaling."""
+        now_ms = await self.now_ms()
+        # The window's full buckets and the current one, so far: the last minute and a bit.
+        current = now_ms // BUCKET_MS
+        first = current - DRAIN_WINDOW_MS // BUCKET_MS
+        buckets = [f"{FINISHED}{b}" for b in range(first, current + 1)]
+        span_s = (DRAIN_WINDOW_MS + now_ms % BUCKET_MS) / 1000
         async with self.redis.pipeline(transaction=False) as pipe:
             pipe.xlen(STREAM)
             pipe.xpending(STREAM, GROUP)
-            length, pending = await pipe.execute(raise_on_error=False)
+            pipe.mget(buckets)
+            length, pending, done = await pipe.execute(raise_on_error=False)
         running = int(pending["pending"]) if isinstance(pending, dict) else 0
-        return Backlog(waiting=max(0, int(length) - running), running=running)
+        ended = sum(int(n) for n in done or [] if n is not None)
+        return Backlog(
+            waiting=max(0, int(length) - running),
+            running=running,
+            drain_per_s=ended / span_s,
+        )
 
     async def final(self, run_id: str) -> tuple[RunState | None, RunResult | None]:
         """A finished run's final state (None if it ended before its first turn) and result
