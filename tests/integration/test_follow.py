@@ -11,6 +11,7 @@ import redis
 from redis.asyncio import BlockingConnectionPool, Redis
 
 from hypereyes_orchestrator import events
+from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.follow import EventHub, TooSlow
 from hypereyes_orchestrator.store import RunStore, events_key, run_key
 from tests.waits import eventually
@@ -39,17 +40,9 @@ async def write(store: RunStore, run_id: str, event: events.Event) -> str:
 
 
 def finished() -> events.RunFinished:
-    result = events.RunFinished.model_validate(
-        {
-            "status": "completed",
-            "usage": {},
-            "tool_rounds": 0,
-            "tool_invocations": 0,
-            "images": 0,
-            "latency_ms": {"total_ms": 1, "policy_ms": 1, "tools_ms": 0, "overhead_ms": 0},
-        }
+    return events.RunFinished.model_validate(
+        RunResult.empty("cancelled", "ended"), from_attributes=True
     )
-    return result
 
 
 async def collect(hub: EventHub, run_id: str, after: str = "0-0") -> list[str]:

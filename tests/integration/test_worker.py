@@ -406,3 +406,19 @@ async def test_finished_runs_export_as_chat_format_jsonl(
     assert ran.returncode == 0, ran.stderr
     assert json.loads(ran.stdout)["status"] == "completed"
     assert json.loads(local.read_text())["messages"] == record["messages"]
+
+
+async def test_admission_reads_the_live_workers_and_the_backlog_in_one_go(
+    client: OrchestratorClient, workers: WorkerFactory, heuristic_sim: str
+) -> None:
+    await client.submit(QUESTION, [image()])
+    await client.submit(QUESTION, [image()])
+    live, backlog = await client.admission()  # no worker yet: nothing alive, two waiting
+    assert live == 0 and (backlog.waiting, backlog.running, backlog.drain_per_s) == (2, 0, 0)
+    workers(heuristic_sim)
+
+    async def drained() -> bool:
+        live, backlog = await client.admission()
+        return live == 1 and backlog.waiting == backlog.running == 0 and backlog.drain_per_s > 0
+
+    await eventually(drained, timeout_s=60, what="the worker to take and end both runs")

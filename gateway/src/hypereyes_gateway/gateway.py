@@ -22,7 +22,7 @@ from hypereyes.protocol.prompts import follow_up, with_images
 from hypereyes_gateway import metrics
 from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
-from hypereyes_gateway.inputs import Inputs
+from hypereyes_gateway.inputs import CheckedImage, Inputs
 from hypereyes_gateway.limits import Decision, Limits
 from hypereyes_gateway.sessions import Session, Sessions
 from hypereyes_gateway.settings import GatewaySettings
@@ -89,8 +89,11 @@ class Gateway:
         )
         stored = await self._stored(session)
         # The run sees the session's images and the new ones: all within one pixel budget.
-        left = self._settings.GATEWAY_MAX_REQUEST_PIXELS - sum(pixels(d) or 0 for d in stored)
-        new_images = await self._images_of(ask, left)
+        stored_pixels = sum(pixels(data) or 0 for data in stored)
+        checked = await self._images_of(
+            ask, self._settings.GATEWAY_MAX_REQUEST_PIXELS - stored_pixels
+        )
+        new_images = [image.data for image in checked]
         images = stored + new_images
         # A session's question names its own images (`img_N`…) in the context of what
         # follows; the run asks it so too once the session had images before it.
@@ -98,11 +101,9 @@ class Gateway:
         asked = named if stored else question
         await self._admission(ask.options.timeout_s)
         run_id = f"run_{uuid.uuid4().hex}"
-        run_pixels = sum(pixels(data) or 0 for data in images)
+        run_pixels = stored_pixels + sum(image.pixels for image in checked)
         decision = await self._limits.start_run(key_id, run_id, run_pixels, self._runs.finished)
-        if decision.limit == "pixels":
-            _admit(decision, "pixels", "images in flight (decoded pixels of its runs together)")
-        _admit(decision, "concurrency", "runs at once")
+        _admit(decision, *_KEY_LIMITS[decision.limit or "runs"])
         metadata = {"key": key_id, "api": ask.api}
         if ask.keep_session:
             metadata["session_id"] = session.id
@@ -165,7 +166,7 @@ class Gateway:
         if session.runs and not await self._runs.finished([session.runs[-1][1]]):
             raise _busy(session.runs[-1][1])
 
-    async def _images_of(self, ask: Ask, left: int) -> list[bytes]:
+    async def _images_of(self, ask: Ask, left: int) -> list[CheckedImage]:
         """The request's images, checked one by one within `left` pixels together."""
         images = []
         for number, source in enumerate(ask.images):
@@ -177,7 +178,7 @@ class Gateway:
                 )
             else:
                 checked = await self._inputs.image(source, param=param, pixels_left=left)
-            left -= pixels(checked) or 0
+            left -= checked.pixels
             images.append(checked)
         return images
 
@@ -207,14 +208,15 @@ class Gateway:
         return images
 
     async def _admission(self, timeout_s: float) -> None:
-        if not await self._runs.workers():
+        live, backlog = await self._runs.admission()
+        if not live:
             raise ApiError(
                 503,
                 "no orchestrator worker is running; retry later",
                 headers={"Retry-After": "5"},
                 reason="no_worker",
             )
-        refusal = admit(await self._runs.backlog(), self._settings.GATEWAY_MAX_BACKLOG, timeout_s)
+        refusal = admit(backlog, self._settings.GATEWAY_MAX_BACKLOG, timeout_s)
         if refusal is not None:
             raise refusal
 
@@ -261,6 +263,13 @@ def _busy(running: str | None) -> ApiError:
         param="session_id",
         reason="session_busy",
     )
+
+
+_KEY_LIMITS = {
+    "runs": ("concurrency", "runs at once"),
+    "pixels": ("pixels", "images in flight (decoded pixels of its runs together)"),
+}
+"""A key's run limit that refused: the rejection's reason, and what the limit is of."""
 
 
 def _admit(decision: Decision, reason: str, what: str) -> None:

@@ -10,6 +10,7 @@ import base64
 import binascii
 import re
 from collections.abc import Sequence
+from typing import NamedTuple
 
 from hypereyes.images import ImageError, decode_image, pixels, release_memory
 from hypereyes.protocol.actions import clean_text
@@ -28,6 +29,13 @@ _DATA_URL = re.compile(r"^data:(?P<mime>[\w.+-]+/[\w.+-]+)?(?:;[\w-]+=[\w.-]+)*;
 class InputError(ApiError):
     def __init__(self, message: str, *, param: str | None = None, status: int = 422) -> None:
         super().__init__(status, message, param=param, reason="invalid")
+
+
+class CheckedImage(NamedTuple):
+    data: bytes
+    """As received."""
+    pixels: int
+    """Decoded."""
 
 
 DECODES_AT_ONCE = 2
@@ -74,7 +82,7 @@ class Inputs:
         if n > limit:
             raise InputError(f"{n} images; the limit is {limit} per request", param=param)
 
-    async def image(self, source: ImageInput, *, param: str, pixels_left: int) -> bytes:
+    async def image(self, source: ImageInput, *, param: str, pixels_left: int) -> CheckedImage:
         if source.url is not None and not source.url.startswith("data:"):
             try:
                 with metrics.FETCH.time():
@@ -85,7 +93,7 @@ class Inputs:
             data = self._base64(source.data or source.url or "", param)
         return await self.image_bytes(data, param=param, pixels_left=pixels_left)
 
-    async def image_bytes(self, data: bytes, *, param: str, pixels_left: int) -> bytes:
+    async def image_bytes(self, data: bytes, *, param: str, pixels_left: int) -> CheckedImage:
         """`data`, checked; `pixels_left`: what the request's images may still have
         together (decoded pixels, read from the header before anything is decoded)."""
         limit = self._settings.GATEWAY_MAX_IMAGE_BYTES
@@ -113,7 +121,7 @@ class Inputs:
                 f"{MAX_ASPECT_RATIO} times the other",
                 param=param,
             )
-        return data
+        return CheckedImage(data, width * height)
 
     def _decoded_size(self, data: bytes) -> tuple[int, int]:
         """Decode the image whole (it must be readable to the end), keep only its size."""

@@ -115,8 +115,8 @@ class Limits:
         stored: list[Any] = await self._redis.zrange(key, 0, -1)
         members = [m.decode() for m in stored]
         done = await finished(members) if members else set()
-        for run in done:
-            await self.end_run(key_id, run)
+        if done:
+            await self._forget(key_id, *done)
         args: list[str | int] = [
             self._max_runs,
             run_id,
@@ -128,7 +128,11 @@ class Limits:
         return _decision(await self._runs(keys=[key, PIXELS_KEY + key_id], args=args))
 
     async def end_run(self, key_id: str, run_id: str) -> None:
+        await self._forget(key_id, run_id)
+
+    async def _forget(self, key_id: str, *run_ids: str) -> None:
+        """Free the slots (and the pixels) of these runs of the key, in one round trip."""
         async with self._redis.pipeline(transaction=True) as pipe:
-            pipe.zrem(RUNS_KEY + key_id, run_id)
-            pipe.hdel(PIXELS_KEY + key_id, run_id)
+            pipe.zrem(RUNS_KEY + key_id, *run_ids)
+            pipe.hdel(PIXELS_KEY + key_id, *run_ids)
             await pipe.execute()

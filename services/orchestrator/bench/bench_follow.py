@@ -24,6 +24,7 @@ from redis.asyncio import BlockingConnectionPool, Redis
 
 from hypereyes_cli.supervisor import redis_server
 from hypereyes_orchestrator import events
+from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.follow import EventHub
 from hypereyes_orchestrator.store import RunStore, events_key, run_key
 
@@ -59,16 +60,8 @@ def _writer(url: str, runs: int) -> None:
 
 
 def _finished() -> str:
-    return events.RunFinished.model_validate(
-        {
-            "status": "completed",
-            "usage": {},
-            "tool_rounds": 0,
-            "tool_invocations": 0,
-            "images": 0,
-            "latency_ms": {"total_ms": 1, "policy_ms": 1, "tools_ms": 0, "overhead_ms": 0},
-        }
-    ).model_dump_json()
+    result = RunResult.empty("cancelled", "the benchmark's end")
+    return events.RunFinished.model_validate(result, from_attributes=True).model_dump_json()
 
 
 async def _measure(url: str, followers: int) -> dict[str, float]:

@@ -105,5 +105,9 @@ class OrchestratorClient:
         return await self._store.workers()
 
     async def backlog(self) -> Backlog:
-        """The queue's depth, for admission control and autoscaling."""
+        """The queue's depth and pace, for admission control and autoscaling."""
         return await self._store.backlog()
+
+    async def admission(self) -> tuple[int, Backlog]:
+        """The workers alive and the backlog, in one round trip: what admitting a run needs."""
+        return await self._store.admission()

@@ -77,24 +77,23 @@ class EventHub:
         stream.followers.add(follower)
         try:
             await self._wake_reader()
-            last = after
-            batch = await self._store.events(run_id, after, block_ms=None)
-            while True:  # what the stream held already, then the reader's
+            # What the stream holds already, then the reader's.
+            batch = await self._store.events(run_id, after)
+            for event in batch.events:
+                yield event
+            while batch.more:
+                batch = await self._store.events(run_id, batch.last)
                 for event in batch.events:
                     yield event
-                last = batch.last
-                if batch.ended:
-                    return
-                if len(batch.events) < 100:
-                    break
-                batch = await self._store.events(run_id, last, block_ms=None)
-            if not batch.events:
+            if batch.ended:
+                return
+            if batch.last == after:  # nothing past `after`: is more to come?
                 status = await self._store.status(run_id)
                 if status is None:
                     raise RunNotFound(run_id)
                 if status in FINAL_STATUSES:
                     return  # its run.finished is behind `after`
-            async for event in self._live(follower, last):
+            async for event in self._live(follower, batch.last):
                 yield event
         finally:
             self._leave(key, follower)

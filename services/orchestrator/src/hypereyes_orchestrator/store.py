@@ -37,6 +37,7 @@ STREAM = "hx:runs"
 GROUP = "workers"
 WORKERS = "hx:workers"
 EVENTS_MAXLEN = 10_000
+EVENTS_PER_READ = 100
 RUN_TTL_S = 86_400
 """How long a run, its events and its images are kept by default (`ORCH_RUN_TTL_S`)."""
 RUN_ID = re.compile(r"^[A-Za-z0-9_.:-]{1,100}$")
@@ -173,6 +174,28 @@ return status
 )
 
 
+# KEYS: workers, stream. ARGV: group. What admission needs, in one round trip by the
+# server's clock. → {live workers, stream length, pending, runs ended, over how many ms}
+ADMISSION = (
+    LUA_NOW_MS
+    + f"local FINISHED, BUCKET_MS, DRAIN_WINDOW_MS = '{FINISHED}', {BUCKET_MS}, {DRAIN_WINDOW_MS}\n"
+    + """
+local live = redis.call('ZCOUNT', KEYS[1], now, '+inf')
+local length = redis.call('XLEN', KEYS[2])
+local pending = 0
+local summary = redis.pcall('XPENDING', KEYS[2], ARGV[1])
+if type(summary) == 'table' and not summary.err then pending = summary[1] end
+-- The window's full buckets and the current one, so far: the last minute and a bit.
+local current = math.floor(now / BUCKET_MS)
+local ended = 0
+for b = current - DRAIN_WINDOW_MS / BUCKET_MS, current do
+  ended = ended + tonumber(redis.call('GET', FINISHED .. b) or 0)
+end
+return {live, length, pending, ended, DRAIN_WINDOW_MS + now % BUCKET_MS}
+"""
+)
+
+
 class RunNotFound(LookupError):
     """No such run (never submitted, or expired)."""
 
@@ -238,6 +261,8 @@ class EventBatch:
     """The id to read on from (past entries that were not ours, too)."""
     ended: bool
     """`run.finished` was among them: nothing follows."""
+    more: bool = False
+    """The read stopped at its count: the stream may hold more past `last`."""
 
 
 class RunStore:
@@ -255,6 +280,7 @@ class RunStore:
             register(x) for x in (EMIT, HEARTBEAT, RELEASE)
         )
         self._finish, self._cancel = register(FINISH), register(CANCEL)
+        self._admission = register(ADMISSION)
 
     # Submitters
 
@@ -295,21 +321,21 @@ class RunStore:
         status = await self.redis.hget(run_key(run_id), "status")
         return _text(status) if status is not None else None
 
-    async def events(self, run_id: str, after: str, *, block_ms: int | None) -> EventBatch:
-        """The run's events after the id `after`, waiting up to `block_ms` for one (None:
-        not at all)."""
-        reply: Any = await self.redis.xread({events_key(run_id): after}, count=100, block=block_ms)
+    async def events(self, run_id: str, after: str) -> EventBatch:
+        """The run's events after the id `after` now in its stream (one read's worth: see
+        `more`); it waits for none (following is `follow`'s)."""
+        reply: Any = await self.redis.xread({events_key(run_id): after}, count=EVENTS_PER_READ)
+        entries = reply[0][1] if reply else []
         events: list[RunEvent] = []
-        last, ended = after, False
-        for entry, fields in reply[0][1] if reply else []:
+        last = after
+        for entry, fields in entries:
             last = entry.decode()
             event = decode_event(last, fields)
             if event is not None:
                 events.append(event)
             if fields.get(b"type") == b"run.finished":
-                ended = True
-                break
-        return EventBatch(events, last, ended)
+                return EventBatch(events, last, ended=True)
+        return EventBatch(events, last, ended=False, more=len(entries) == EVENTS_PER_READ)
 
     async def cancel(self, run_id: str) -> Cancelled:
         """End a queued run now, or flag a running one for its worker."""
@@ -352,25 +378,21 @@ class RunStore:
         return [name.decode() for name in names]
 
     async def backlog(self) -> Backlog:
-        """The queue's depth, for admission control and autoscaling."""
-        now_ms = await self.now_ms()
-        # The window's full buckets and the current one, so far: the last minute and a bit.
-        current = now_ms // BUCKET_MS
-        first = current - DRAIN_WINDOW_MS // BUCKET_MS
-        buckets = [f"{FINISHED}{b}" for b in range(first, current + 1)]
-        span_s = (DRAIN_WINDOW_MS + now_ms % BUCKET_MS) / 1000
-        async with self.redis.pipeline(transaction=False) as pipe:
-            pipe.xlen(STREAM)
-            pipe.xpending(STREAM, GROUP)
-            pipe.mget(buckets)
-            length, pending, done = await pipe.execute(raise_on_error=False)
-        running = int(pending["pending"]) if isinstance(pending, dict) else 0
-        ended = sum(int(n) for n in done or [] if n is not None)
-        return Backlog(
+        """The queue's depth and pace, for admission control and autoscaling."""
+        return (await self.admission())[1]
+
+    async def admission(self) -> tuple[int, Backlog]:
+        """How many workers are alive, and the queue's depth and pace: one round trip."""
+        live, length, pending, ended, span_ms = await self._admission(
+            keys=[WORKERS, STREAM], args=[GROUP]
+        )
+        running = int(pending)
+        backlog = Backlog(
             waiting=max(0, int(length) - running),
             running=running,
-            drain_per_s=ended / span_s,
+            drain_per_s=int(ended) / (int(span_ms) / 1000),
         )
+        return int(live), backlog
 
     async def final(self, run_id: str) -> tuple[RunState | None, RunResult | None]:
         """A finished run's final state (None if it ended before its first turn) and result
