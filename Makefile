@@ -51,5 +51,5 @@ lint: env
 bench: env
 	PYTHONPATH=. .venv/bin/python tool-adapters/search/bench/bench_search.py
 	PYTHONPATH=. .venv/bin/python services/orchestrator/bench/bench_orchestrator.py
-	PYTHONPATH=. .venv/bin/python services/orchestrator/bench/bench_follow.py 1000 5000
+	PYTHONPATH=. .venv/bin/python services/orchestrator/bench/bench_follow.py 1000 5000 10000
 	PYTHONPATH=. .venv/bin/python gateway/bench/bench_gateway.py

@@ -13,7 +13,7 @@ from redis.asyncio import BlockingConnectionPool, Redis
 from hypereyes_orchestrator import events
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.follow import EventHub, TooSlow
-from hypereyes_orchestrator.store import RunStore, events_key, run_key
+from hypereyes_orchestrator.store import RunStore, run_key
 from tests.waits import eventually
 
 
@@ -26,17 +26,28 @@ async def store(redis_sync: redis.Redis, redis_url: str) -> AsyncIterator[RunSto
     await connection.aclose()
 
 
+@pytest.fixture
+async def hub(store: RunStore) -> AsyncIterator[EventHub]:
+    async with EventHub(store) as hub:
+        yield hub
+
+
+WORKER = "worker-1"
+
+
 async def running(store: RunStore, run_id: str) -> None:
-    await store.redis.hset(run_key(run_id), mapping={"status": "running", "request": "{}"})
+    await store.redis.hset(
+        run_key(run_id), mapping={"status": "running", "request": "{}", "owner": WORKER}
+    )
 
 
 async def write(store: RunStore, run_id: str, event: events.Event) -> str:
-    """As the worker's EMIT and FINISH scripts write them."""
-    fields = {"type": event.type, "data": event.model_dump_json()}
-    entry = await store.redis.xadd(events_key(run_id), fields)  # type: ignore[arg-type]
+    """As the worker writes them: appended to the stream and published, in one script."""
+    entry = await store.emit(run_id, WORKER, event)
+    assert entry is not None
     if isinstance(event, events.RunFinished):
         await store.redis.hset(run_key(run_id), "status", event.status)
-    return entry.decode() if isinstance(entry, bytes) else str(entry)
+    return entry
 
 
 def finished() -> events.RunFinished:
@@ -50,9 +61,8 @@ async def collect(hub: EventHub, run_id: str, after: str = "0-0") -> list[str]:
 
 
 async def test_many_followers_share_one_reader_and_each_gets_every_event_once(
-    store: RunStore, redis_sync: redis.Redis
+    store: RunStore, hub: EventHub, redis_sync: redis.Redis
 ) -> None:
-    hub = EventHub(store)
     runs = [f"run_{n}" for n in range(20)]
     for run_id in runs:
         await running(store, run_id)
@@ -84,8 +94,9 @@ async def test_many_followers_share_one_reader_and_each_gets_every_event_once(
     assert hub.followed == 0
 
 
-async def test_a_finished_run_ends_at_once_wherever_it_is_resumed(store: RunStore) -> None:
-    hub = EventHub(store)
+async def test_a_finished_run_ends_at_once_wherever_it_is_resumed(
+    store: RunStore, hub: EventHub
+) -> None:
     await running(store, "run_done")
     first = await write(store, "run_done", events.TurnStarted(turn=0))
     last = await write(store, "run_done", finished())
@@ -98,7 +109,11 @@ async def test_a_finished_run_ends_at_once_wherever_it_is_resumed(store: RunStor
 async def test_a_follower_too_slow_for_its_buffer_is_cut_off_and_resumes_without_a_gap(
     store: RunStore,
 ) -> None:
-    hub = EventHub(store, buffer=2)
+    async with EventHub(store, buffer=2) as hub:
+        await _cut_off_and_resumed(store, hub)
+
+
+async def _cut_off_and_resumed(store: RunStore, hub: EventHub) -> None:
     await running(store, "run_slow")
     following = hub.follow("run_slow", "0-0")
     written = [await write(store, "run_slow", events.TurnStarted(turn=0))]
@@ -117,3 +132,21 @@ async def test_a_follower_too_slow_for_its_buffer_is_cut_off_and_resumes_without
                 taken.append(event.id)
     resumed = await collect(hub, "run_slow", taken[-1])
     assert taken + resumed == written
+
+
+async def test_events_published_while_the_connection_was_down_are_caught_up_from_the_stream(
+    store: RunStore, hub: EventHub, redis_sync: redis.Redis
+) -> None:
+    await running(store, "run_cut")
+    following = hub.follow("run_cut", "0-0")
+    written = [await write(store, "run_cut", events.TurnStarted(turn=0))]
+    taken = [(await anext(following)).id]
+    # The hub's pub/sub connection is cut; what is published until it is back is lost
+    # to the channel, not to the follower.
+    assert redis_sync.client_kill_filter(_type="pubsub") == 1
+    for turn in range(1, 4):
+        written.append(await write(store, "run_cut", events.TurnStarted(turn=turn)))
+    written.append(await write(store, "run_cut", finished()))
+    async with asyncio.timeout(10):
+        taken += [event.id async for event in following]
+    assert taken == written

@@ -44,6 +44,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     built = parts_of(app)
     log.info("gateway %s: model=%s", __version__, built.settings.GATEWAY_MODEL)
     yield
+    await built.runs.aclose()
     await built.fetcher.aclose()
     await built.redis.aclose()
 

@@ -1,6 +1,7 @@
 """One way to start a service: `python -m <package> [--host H] [--port P]`."""
 
 import argparse
+import gc
 import sys
 from collections.abc import Callable
 from typing import TypeVar
@@ -42,6 +43,10 @@ def serve(
         app = create_app(settings)
     except startup_errors as exc:
         sys.exit(f"{package}: {exc}")
+    # What start-up made (modules, schemas: most of the heap) lives as long as the process:
+    # kept out of the collector, its full passes no longer stall the event loop for tens of
+    # ms while thousands of clients wait (docs/orchestrator.md#following-many-runs).
+    gc.freeze()
     uvicorn.run(
         app,
         host=settings.HOST,

@@ -52,6 +52,7 @@ async def _submit(
             print(f"{event.type} {_summary(event.data)}", file=sys.stderr, flush=True)
         return await client.wait(run_id)
     finally:
+        await client.aclose()
         await redis.aclose()
 
 

@@ -40,6 +40,11 @@ class OrchestratorClient:
         self._images = ImageStore(redis, ttl_s=ttl_s)
         self._hub = EventHub(self._store)
 
+    async def aclose(self) -> None:
+        """Stop following (the event reader gives its connection back); the Redis client
+        is the caller's to close."""
+        await self._hub.aclose()
+
     async def submit(
         self,
         question: str,
@@ -73,8 +78,9 @@ class OrchestratorClient:
         """The run's events after the event id `after` (all of them by default), as they
         come, until `run.finished`; at once nothing more for a finished run whose
         `run.finished` is at or before `after`. Every caller in this process shares one
-        blocking reader (`follow`). Raises RunNotFound for a run that doesn't exist, and
-        `TooSlow` when the caller fell a buffer behind (resume from the last id taken)."""
+        reader and its one connection (`follow`). Raises RunNotFound for a run that
+        doesn't exist, and `TooSlow` when the caller fell a buffer behind (resume from the
+        last id taken)."""
         if not is_event_id(after):
             raise ValueError("`after` is an event id such as 1765700000000-0")
         async for event in self._hub.follow(run_id, after):

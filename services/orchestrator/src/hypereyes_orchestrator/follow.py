@@ -1,52 +1,66 @@
 """Following the events of any number of runs over one Redis connection.
 
 A process that serves many waiting clients (a gateway replica: sync asks, SSE streams,
-chat streams) must not give each its own blocking read. One reader task per process
-`XREAD`s every followed run's stream in one blocking call and hands each entry to the
-followers of that run, each through a bounded queue; a new follower wakes the reader
-(an entry in a stream of the process's own) so its run joins the next call at once.
+chat streams) must not give each its own blocking read. The script that appends a run's
+event to its stream (the record) also publishes it on the run's channel
+(`live_channel`). One reader per process holds one pub/sub connection, subscribes the
+channel of each run followed there, once however many follow it, and hands each message
+to that run's followers through bounded queues. What it costs grows with the events
+delivered, not with the runs followed (an `XREAD` of every followed stream costs
+O(runs) per call: docs/orchestrator.md#following-runs has both measured).
 
-A follower first reads what its run's stream already holds past its id with one short
-`XRANGE`, then takes the reader's entries, skipping any it has seen, so it gets every
-event once, in order, wherever it started. One that reads too slowly for its queue is
-dropped with `TooSlow`: the stream is the record, so it resumes from the last id it got.
+A follower first waits until its run's channel is subscribed, then reads what the stream
+holds past its id (`XRANGE`), then takes the channel's events, skipping any it has seen:
+every event once, in order, wherever it started. Pub/sub loses messages only while its
+connection is down, so after a reconnect every follower catches up from the stream again.
+One that reads too slowly for its queue is dropped with `TooSlow`: the stream is the
+record, so it resumes from the last id it got.
 """
 
 import asyncio
+import contextlib
+import enum
 import logging
-import uuid
-from collections.abc import AsyncIterator
+from collections import deque
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from redis.asyncio.client import PubSub
 from redis.exceptions import RedisError
 
 from hypereyes_orchestrator.api import FINAL_STATUSES
 from hypereyes_orchestrator.events import RunEvent
-from hypereyes_orchestrator.store import RunNotFound, RunStore, decode_event, events_key
+from hypereyes_orchestrator.store import RunNotFound, RunStore, decode_live, live_channel
 
 log = logging.getLogger(__name__)
 BUFFER = 1000
 """Events a follower may have waiting before it is too slow (a run has a few dozen)."""
-BLOCK_MS = 1000
+TEND_S = 0.1
+"""How long after a run's last follower left its channel is unsubscribed."""
 
 
 class TooSlow(Exception):
     """The follower's buffer filled: it read more slowly than its run wrote."""
 
 
+class _Signal(enum.Enum):
+    SLOW = "the follower fell a buffer behind"
+    RESYNC = "messages may have been lost: catch up from the stream"
+
+
 @dataclass(eq=False)  # by identity: a set holds them
 class _Follower:
-    queue: asyncio.Queue[RunEvent | None]
-    """Bounded; None at the end of it: the follower was too slow."""
+    queue: asyncio.Queue[RunEvent | _Signal]
     slow: bool = False
 
 
-@dataclass
-class _Stream:
-    cursor: str
-    """The last entry the reader read of this stream."""
+@dataclass(eq=False)
+class _Channel:
     followers: set[_Follower] = field(default_factory=set)
+    subscribed: asyncio.Event = field(default_factory=asyncio.Event)
+    """Redis has taken the SUBSCRIBE: nothing published from then on is missed."""
+    subscribing: asyncio.Task[None] | None = None
 
 
 class EventHub:
@@ -55,127 +69,236 @@ class EventHub:
     def __init__(self, store: RunStore, *, buffer: int = BUFFER) -> None:
         self._store = store
         self._buffer = buffer
-        self._streams: dict[str, _Stream] = {}
-        self._wake = f"hx:follow:{uuid.uuid4().hex}"
-        self._wake_cursor = "0-0"
-        self._woken = False
-        """A wake-up is on its way: the followers that come meanwhile need no other."""
+        self._channels: dict[bytes, _Channel] = {}
+        self._idle: set[bytes] = set()
+        """Channels whose last follower left: the reader unsubscribes them."""
+        self._pubsub: PubSub | None = None
         self._reader: asyncio.Task[None] | None = None
+        self._lock = asyncio.Lock()
+        """Held while (un)subscribing: what goes on the wire is in the order of the dict."""
+        self._pings = 0
+        self._barriers: deque[tuple[int, Callable[[], None]]] = deque()
+        """PINGs sent after SUBSCRIBEs, and what to do once Redis answers each: by then it
+        has run every command sent before it (one connection's commands run in order)."""
+        self._tender: asyncio.Task[None] | None = None
+        self._resubscribed: asyncio.Task[None] | None = None
 
     @property
     def followed(self) -> int:
         """Runs followed now."""
-        return len(self._streams)
+        return sum(1 for channel in self._channels.values() if channel.followers)
+
+    async def __aenter__(self) -> "EventHub":
+        return self
+
+    async def __aexit__(self, *_: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        """Stop the reader and give its connection back (at shutdown)."""
+        for task in (self._tender, self._resubscribed):
+            if task is not None:
+                task.cancel()
+        async with self._lock:
+            await self._disconnect()
 
     async def follow(self, run_id: str, after: str) -> AsyncIterator[RunEvent]:
         """The run's events after the id `after`, until `run.finished`; at once nothing
         for a finished run whose end is at or before `after`. Raises RunNotFound, and
         TooSlow for a follower that fell a buffer behind."""
         follower = _Follower(asyncio.Queue(maxsize=self._buffer))
-        key = events_key(run_id)
-        stream = self._streams.setdefault(key, _Stream(cursor=after))
-        stream.followers.add(follower)
+        name = live_channel(run_id).encode()
+        channel = self._join(name, follower)
         try:
-            await self._wake_reader()
-            # What the stream holds already, then the reader's.
-            batch = await self._store.events(run_id, after)
-            for event in batch.events:
-                yield event
-            while batch.more:
-                batch = await self._store.events(run_id, batch.last)
-                for event in batch.events:
+            if channel.subscribing is not None:  # shielded: it serves every follower
+                await asyncio.shield(channel.subscribing)
+            await channel.subscribed.wait()
+            last = after
+            while True:  # what the stream holds, then the channel's, until resynced
+                more = True
+                while more:
+                    batch = await self._store.events(run_id, last)
+                    for event in batch.events:
+                        yield event
+                    if batch.ended:
+                        return
+                    last, more = batch.last, batch.more
+                if last == after and await self._ended_before(run_id):
+                    return
+                async for event in self._live(follower, last):
+                    last = event.id
                     yield event
-            if batch.ended:
-                return
-            if batch.last == after:  # nothing past `after`: is more to come?
-                status = await self._store.status(run_id)
-                if status is None:
-                    raise RunNotFound(run_id)
-                if status in FINAL_STATUSES:
-                    return  # its run.finished is behind `after`
-            async for event in self._live(follower, batch.last):
-                yield event
+                    if event.type == "run.finished":
+                        return
         finally:
-            self._leave(key, follower)
+            self._leave(name, follower)
+
+    async def _ended_before(self, run_id: str) -> bool:
+        """Nothing past `after` in the stream: True when no more will come either."""
+        status = await self._store.status(run_id)
+        if status is None:
+            raise RunNotFound(run_id)
+        return status in FINAL_STATUSES  # its run.finished is behind `after`
 
     async def _live(self, follower: _Follower, last: str) -> AsyncIterator[RunEvent]:
+        """The channel's events past `last`, until a resync is asked for."""
         seen = _id(last)
         while True:
-            event = await follower.queue.get()
-            if event is None:
+            item = await follower.queue.get()
+            if item is _Signal.SLOW:
                 raise TooSlow("the client read the run's events too slowly")
-            if _id(event.id) <= seen:
-                continue  # read already from the stream itself
-            yield event
-            if event.type == "run.finished":
+            if item is _Signal.RESYNC:
                 return
+            if _id(item.id) <= seen:
+                continue  # read already from the stream itself
+            seen = _id(item.id)
+            yield item
 
-    def _leave(self, key: str, follower: _Follower) -> None:
-        stream = self._streams.get(key)
-        if stream is None:
-            return
-        stream.followers.discard(follower)
-        if not stream.followers:
-            del self._streams[key]
+    def _join(self, name: bytes, follower: _Follower) -> _Channel:
+        channel = self._channels.get(name)
+        if channel is None:
+            channel = self._channels[name] = _Channel()
+            channel.subscribing = asyncio.create_task(self._subscribe(name, channel))
+        channel.followers.add(follower)
+        self._idle.discard(name)
+        return channel
 
-    async def _wake_reader(self) -> None:
-        if self._reader is None or self._reader.done():
-            self._reader = asyncio.create_task(self._read())
+    def _leave(self, name: bytes, follower: _Follower) -> None:
+        channel = self._channels.get(name)
+        if channel is None:
             return
-        if self._woken:
+        channel.followers.discard(follower)
+        if channel.followers:
             return
-        # The reader is blocked on the streams it knew: an entry in its own wakes it.
-        self._woken = True
-        async with self._store.redis.pipeline(transaction=False) as pipe:
-            pipe.xadd(self._wake, {"w": "1"}, maxlen=1, approximate=False)
-            pipe.expire(self._wake, 60)
-            await pipe.execute()
+        self._idle.add(name)
+        if self._tender is None:
+            self._tender = asyncio.create_task(self._tend())
 
-    async def _read(self) -> None:
-        """Until no run is followed: read every followed stream, hand out the entries."""
-        while self._streams:
-            self._woken = False  # this read sees every stream followed so far
-            streams: dict[Any, Any] = {self._wake: self._wake_cursor}
-            streams.update((key, s.cursor) for key, s in self._streams.items())
+    async def _subscribe(self, name: bytes, channel: _Channel) -> None:
+        try:
+            async with self._lock:
+                pubsub = await self._connect()
+                await pubsub.subscribe(name)
+                await self._barrier(pubsub, channel.subscribed.set)
+        except BaseException:
+            if self._channels.get(name) is channel:
+                del self._channels[name]  # the next follower tries again
+            raise
+        finally:
+            channel.subscribing = None
+
+    async def _barrier(self, pubsub: PubSub, then: Callable[[], None]) -> None:
+        self._pings += 1
+        self._barriers.append((self._pings, then))
+        await pubsub.ping(str(self._pings))
+
+    async def _connect(self) -> PubSub:
+        if self._pubsub is None:
+            pubsub = self._store.redis.pubsub(
+                ignore_subscribe_messages=True, push_handler_func=_as_message
+            )
+            await pubsub.connect()  # type: ignore[no-untyped-call]
+            assert pubsub.connection is not None
+            pubsub.connection.register_connect_callback(self._on_connect)
+            self._pubsub = pubsub
+            self._reader = asyncio.create_task(self._read(pubsub))
+        return self._pubsub
+
+    async def _read(self, pubsub: PubSub) -> None:
+        """Hand out the channels' messages (until the last channel is unsubscribed)."""
+        while True:
             try:
-                reply: Any = await self._store.redis.xread(streams, count=100, block=BLOCK_MS)
+                message = await pubsub.get_message(timeout=None)
             except RedisError as exc:
                 log.warning("following runs' events failed (%s); retrying", type(exc).__name__)
                 await asyncio.sleep(0.5)
                 continue
-            for raw_key, entries in reply or []:
-                key = raw_key.decode()
-                if key == self._wake:
-                    self._wake_cursor = entries[-1][0].decode()
-                    continue
-                self._hand_out(key, entries)
-
-    def _hand_out(self, key: str, entries: list[tuple[bytes, dict[bytes, bytes]]]) -> None:
-        stream = self._streams.get(key)
-        if stream is None:
-            return
-        for entry, fields in entries:
-            stream.cursor = entry.decode()
-            event = decode_event(stream.cursor, fields)
-            if event is None:
+            if message is None:
                 continue
-            for follower in list(stream.followers):
-                _offer(follower, event)
-        if any(fields.get(b"type") == b"run.finished" for _, fields in entries):
-            del self._streams[key]  # nothing follows; its followers end on that event
+            if message["type"] == "message":
+                self._hand_out(message["channel"], message["data"])
+            elif message["type"] == "pong" and message["data"].isdigit():
+                self._passed(int(message["data"]))
+
+    async def _tend(self) -> None:
+        """Unsubscribe the channels nobody follows any more (a moment later, so that the
+        followers of a run that ends go in one command); once none is left, stop reading
+        and give the connection back."""
+        await asyncio.sleep(TEND_S)
+        self._tender = None
+        async with self._lock:
+            idle = [name for name in self._idle if not self._channels[name].followers]
+            self._idle.clear()
+            for name in idle:
+                del self._channels[name]
+            pubsub = self._pubsub
+            if pubsub is None:
+                return
+            if idle:
+                await pubsub.unsubscribe(*idle)
+            if not self._channels and not self._barriers:
+                await self._disconnect()
+
+    async def _disconnect(self) -> None:
+        """With the lock held."""
+        reader, pubsub = self._reader, self._pubsub
+        self._reader = self._pubsub = None
+        if reader is not None:
+            reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await reader
+        if pubsub is not None:
+            if pubsub.connection is not None:
+                pubsub.connection.deregister_connect_callback(self._on_connect)
+            await pubsub.aclose()
+
+    def _on_connect(self, connection: Any) -> None:
+        # redis-py has subscribed the channels again; what was published meanwhile is lost
+        # to them: once Redis has taken those SUBSCRIBEs, every follower catches up.
+        if self._resubscribed is None or self._resubscribed.done():
+            self._resubscribed = asyncio.create_task(self._after_reconnect())
+
+    async def _after_reconnect(self) -> None:
+        async with self._lock:
+            if self._pubsub is not None:
+                await self._barrier(self._pubsub, self._resync)
+
+    def _resync(self) -> None:
+        for channel in self._channels.values():
+            for follower in list(channel.followers):
+                _offer(follower, _Signal.RESYNC)
+
+    def _passed(self, ping: int) -> None:
+        while self._barriers and self._barriers[0][0] <= ping:
+            self._barriers.popleft()[1]()
+
+    def _hand_out(self, name: bytes, message: bytes) -> None:
+        channel = self._channels.get(name)
+        if channel is None:
+            return
+        event = decode_live(message)
+        if event is None:
+            return
+        for follower in list(channel.followers):
+            _offer(follower, event)
 
 
-def _offer(follower: _Follower, event: RunEvent) -> None:
+async def _as_message(response: Any) -> Any:
+    """Pub/sub messages as they are, to `get_message` (redis-py's default also logs each)."""
+    return response
+
+
+def _offer(follower: _Follower, item: RunEvent | _Signal) -> None:
     if follower.slow:
         return
     try:
-        follower.queue.put_nowait(event)
+        follower.queue.put_nowait(item)
     except asyncio.QueueFull:
         # Dropped whole, not with a gap: it resumes from the last event it took.
         follower.slow = True
         while not follower.queue.empty():
             follower.queue.get_nowait()
-        follower.queue.put_nowait(None)
+        follower.queue.put_nowait(_Signal.SLOW)
 
 
 def _id(entry: str) -> tuple[int, int]:

@@ -8,6 +8,9 @@
   final state, which the SFT export rebuilds the conversation from), `turns`,
   `result`, `cancel`, Redis-clock times `created_ms`, `started_ms`, `finished_ms`.
 - `hx:run:{id}:events`: the run's events (`type`, `data`), capped, expiring with the run.
+  The script that appends one also publishes it on the channel `hx:run:{id}:live`
+  (`{entry id} {data}`), so that followers get it at once (`follow`); the stream is the
+  record, the channel only the fast path.
 - `hx:workers`: a sorted set of live workers, scored by when their heartbeat expires.
 
 Every write that depends on who owns a run checks `owner` inside the script, so a worker
@@ -52,6 +55,14 @@ def events_key(run_id: str) -> str:
     return f"hx:run:{run_id}:events"
 
 
+LIVE = ":live"
+
+
+def live_channel(run_id: str) -> str:
+    """Where the run's events are published as they are appended (`run_key` + `LIVE`)."""
+    return f"{run_key(run_id)}{LIVE}"
+
+
 FINISHED = "hx:runs:finished:"
 """Runs ended, counted per 10-second bucket (`{FINISHED}{ms // BUCKET_MS}`): the queue's
 drain rate, for admission."""
@@ -62,6 +73,7 @@ DRAIN_WINDOW_MS = 60_000
 _FINISH = (
     LUA_NOW_MS
     + f"local FINISHED, BUCKET_MS, DRAIN_WINDOW_MS = '{FINISHED}', {BUCKET_MS}, {DRAIN_WINDOW_MS}\n"
+    + f"local LIVE = '{LIVE}'\n"
     + """
 local function finish(a)
   local entry = redis.call('HGET', KEYS[1], 'entry')
@@ -69,8 +81,9 @@ local function finish(a)
   redis.call('HDEL', KEYS[1], 'owner')
   redis.call('XACK', KEYS[2], ARGV[a], entry)
   redis.call('XDEL', KEYS[2], entry)
-  redis.call('XADD', KEYS[3], 'MAXLEN', '~', ARGV[a + 5], '*',
-             'type', 'run.finished', 'data', ARGV[a + 3])
+  local event = redis.call('XADD', KEYS[3], 'MAXLEN', '~', ARGV[a + 5], '*',
+                          'type', 'run.finished', 'data', ARGV[a + 3])
+  redis.call('PUBLISH', KEYS[1] .. LIVE, event .. ' ' .. ARGV[a + 3])
   redis.call('EXPIRE', KEYS[1], ARGV[a + 4])
   redis.call('EXPIRE', KEYS[3], ARGV[a + 4])
   local done = FINISHED .. math.floor(now / BUCKET_MS)
@@ -116,13 +129,18 @@ return redis.call('HEXISTS', KEYS[1], 'cancel')
 """
 
 # KEYS: run, events. ARGV: worker, type, data, ttl, cap. An event of the run's owner only,
-# so a worker that lost the run can't interleave its events. → -1 (not ours), 1
-EMIT = """
+# so a worker that lost the run can't interleave its events. → -1 (not ours), its id
+EMIT = (
+    f"local LIVE = '{LIVE}'\n"
+    + """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return -1 end
-redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[5], '*', 'type', ARGV[2], 'data', ARGV[3])
+local event = redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[5], '*',
+                         'type', ARGV[2], 'data', ARGV[3])
 redis.call('EXPIRE', KEYS[2], ARGV[4])
-return 1
+redis.call('PUBLISH', KEYS[1] .. LIVE, event .. ' ' .. ARGV[3])
+return event
 """
+)
 
 # KEYS: run, stream. ARGV: worker, group, entry. Renews the entry's claim (its idle time
 # restarts) only while the run is still ours. → -1 (not ours), 0, 1 (cancel requested)
@@ -464,13 +482,14 @@ class RunStore:
         )
         return _claim(answer)
 
-    async def emit(self, run_id: str, worker: str, event: Event) -> bool:
-        """Append an event of the run's owner; False when `worker` lost the run."""
+    async def emit(self, run_id: str, worker: str, event: Event) -> str | None:
+        """Append (and publish) an event of the run's owner: its id; None when `worker`
+        lost the run."""
         added = await self._emit(
             keys=[run_key(run_id), events_key(run_id)],
             args=[worker, event.type, event.model_dump_json(), self.ttl_s, EVENTS_MAXLEN],
         )
-        return int(added) == 1
+        return added.decode() if isinstance(added, bytes) else None
 
     async def renew(self, worker: str, runs: Sequence[tuple[str, str]]) -> list[Claim]:
         """Renew the claims of `runs` (run id, entry) in one round trip, in order."""
@@ -564,6 +583,12 @@ def decode_event(entry: str, fields: dict[bytes, bytes]) -> RunEvent | None:
         return RunEvent(id=entry, data=EVENT.validate_json(fields[b"data"]))
     except (KeyError, ValidationError):
         return None  # not one of ours: skipped rather than ending the reader
+
+
+def decode_live(message: bytes) -> RunEvent | None:
+    """A message of a run's live channel (`{entry id} {data}`) as its event."""
+    entry, _, data = message.partition(b" ")
+    return decode_event(entry.decode(errors="replace"), {b"data": data})
 
 
 def _delivery(entry: bytes | str, fields: dict[bytes, bytes] | None) -> Delivery:

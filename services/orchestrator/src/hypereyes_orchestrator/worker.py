@@ -222,7 +222,7 @@ class Worker:
             added = await self._store.emit(active.run_id, self.name, event)
         except RedisError as exc:  # the run can't be followed: leave it for another attempt
             raise RunAbandoned(f"Redis failed ({type(exc).__name__})") from exc
-        if not added:
+        if added is None:
             active.lost = True
             raise RunAbandoned("another worker took the run over")
 
