@@ -6,7 +6,7 @@ UV := $(shell command -v uv 2>/dev/null || echo .tools/bin/uv)
 export UV_PYTHON_DOWNLOADS := never
 PYTEST_ARGS ?=
 
-.PHONY: up test test-vllm coverage lint bench env prometheus
+.PHONY: up test test-slow test-vllm coverage lint bench env prometheus
 
 $(UV):
 	$(PYTHON) -m venv .tools
@@ -20,6 +20,10 @@ up: env
 
 test: lint prometheus
 	.venv/bin/python -m pytest $(PYTEST_ARGS)
+
+# The slow tier: the scale tests (a thousand clients waiting on one gateway), minutes each.
+test-slow: env
+	.venv/bin/python -m pytest -m slow $(PYTEST_ARGS)
 
 # The suite under coverage.py, the services' child processes included; the report per file.
 coverage: env prometheus

@@ -172,8 +172,9 @@ async def test_a_run_goes_through_a_worker_and_its_events_tell_it(
     assert 'hypereyes_runs_total{status="completed"} 1.0' in metrics
     assert "hypereyes_run_queue_wait_seconds_count 1.0" in metrics
     assert await client.workers() and (await client.backlog()).waiting == 0
-    # The run's end counts in the queue's pace (runs ended per second, the last minute).
-    assert 0 < (await client.backlog()).drain_per_s <= 1 / 60
+    # The run's end counts in the queue's pace: runs ended per second, over the last minute
+    # or since they began to end in it, at least one 10-second bucket.
+    assert 0 < (await client.backlog()).drain_per_s <= 1 / 10
 
 
 async def test_a_killed_workers_run_is_resumed_by_another_without_losing_a_turn(

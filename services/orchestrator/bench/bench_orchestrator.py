@@ -11,7 +11,7 @@ jitter, no per-token delay) and one orchestrator worker; runs are submitted with
 1-megapixel image and its own queries, so no search is a cache hit. Figures are printed,
 not asserted.
 
-1. Overhead per turn at 1, 16 and 64 concurrent runs of a 3-round run (4 regions, then
+1. Overhead per turn at 1, 16 and 64 (`--levels`) concurrent runs of a 3-round run (4 regions, then
    3 queries, then 4 more regions, then the answer: 4 turns). Two figures per run:
    - *unsimulated*: end to end (submission to result) minus what is simulated, 4·T and
      3·L, per turn. It holds everything that isn't the model or the search engine: the
@@ -22,7 +22,7 @@ not asserted.
    - where the rest goes: a policy call's time over T (the HTTP hop, encoding the body,
      policy-sim's own work) and a tool round's over L (crops, the adapter, the fake's
      fetch of each image, and waiting for the cap).
-2. CPU time per run: the worker process's user + system CPU over the sequential runs.
+2. CPU time per run: the worker process's user + system CPU over each level's runs.
 3. Fan-out: the tool time of a round of 8 regions over that of a round of 1 region
    (medians). Serial crop-then-search would be 8; the target is at most 1.15.
 """
@@ -154,7 +154,7 @@ def script(path: Path, args: argparse.Namespace) -> None:
 
 
 async def run(args: argparse.Namespace) -> None:
-    levels = [(1, args.sequential_runs), (16, 16 * args.waves), (64, 64 * args.waves)]
+    levels = [(1, args.sequential_runs)] + [(n, n * args.waves) for n in args.levels]
     args.runs = args.warmup + sum(n for _, n in levels)
     procs: list[Process] = []
     with redis_server() as redis_url, tempfile.TemporaryDirectory() as tmp:
@@ -183,7 +183,7 @@ async def run(args: argparse.Namespace) -> None:
                     "REDIS_URL": redis_url,
                     "POLICY_URL": f"{sim_url}/v1",
                     "SEARCH_URL": adapter_url,
-                    "ORCH_CONCURRENCY": "64",
+                    "ORCH_CONCURRENCY": str(max(args.levels)),
                     "LOG_LEVEL": "warning",
                 }
             )
@@ -200,9 +200,8 @@ async def run(args: argparse.Namespace) -> None:
             for concurrency, runs in levels:
                 cpu = cpu_seconds(worker.popen.pid)
                 await bench.level(concurrency, runs, offset)
-                if concurrency == 1:
-                    per_run = (cpu_seconds(worker.popen.pid) - cpu) / runs * 1000
-                    print(f"worker CPU per run (sequential): {per_run:.1f} ms")
+                per_run = (cpu_seconds(worker.popen.pid) - cpu) / runs * 1000
+                print(f"{concurrency:>3} at once | worker CPU per run: {per_run:.1f} ms")
                 offset += runs
             await bench.fan_out(args.fan_out_repeats, 1_000_000)
             await redis.aclose()
@@ -217,6 +216,13 @@ def main() -> None:
     parser.add_argument("--latency-ms", type=float, default=200.0, help="upstream latency L")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--sequential-runs", type=int, default=20)
+    parser.add_argument(
+        "--levels",
+        type=lambda text: [int(n) for n in text.split(",")],
+        default=[16, 64],
+        help="runs in flight at once after the sequential ones, e.g. 100,500 (the worker's "
+        "ORCH_CONCURRENCY is the largest)",
+    )
     parser.add_argument("--waves", type=int, default=2, help="runs per level: waves × level")
     parser.add_argument("--fan-out-repeats", type=int, default=7)
     sys.stdout.reconfigure(line_buffering=True)  # type: ignore[union-attr]

@@ -56,9 +56,16 @@ class Completion:
 class PolicyClient:
     def __init__(self, settings: OrchestratorSettings, http: httpx.AsyncClient | None = None):
         self._settings = settings
+        slots = settings.POLICY_MAX_CONNECTIONS
         self._http = http or httpx.AsyncClient(
-            base_url=settings.POLICY_URL.rstrip("/"), timeout=settings.POLICY_TIMEOUT_S
+            base_url=settings.POLICY_URL.rstrip("/"),
+            timeout=settings.POLICY_TIMEOUT_S,
+            limits=httpx.Limits(max_connections=slots, max_keepalive_connections=slots),
         )
+        # Turns past the pool's size wait here, not in httpx's pool: that one matches every
+        # queued request against every connection whenever one frees (quadratic: a worker
+        # of 1,000 runs spent its whole core on it).
+        self._slots = asyncio.Semaphore(slots)
 
     @property
     def model(self) -> str:
@@ -114,9 +121,12 @@ class PolicyClient:
             content = await asyncio.to_thread(
                 request.model_dump_json, exclude_unset=True, exclude_none=True
             )
-            response = await self._http.post(
-                "/chat/completions", content=content, headers={"content-type": "application/json"}
-            )
+            async with self._slots:
+                response = await self._http.post(
+                    "/chat/completions",
+                    content=content,
+                    headers={"content-type": "application/json"},
+                )
         except httpx.TimeoutException:
             raise _Retryable(
                 f"the policy timed out after {self._settings.POLICY_TIMEOUT_S:g} s"

@@ -33,6 +33,11 @@ class OrchestratorSettings(RunStoreSettings):
     POLICY_BACKOFF_S: Annotated[float, Field(gt=0)] = Field(
         0.5, description="First policy retry's backoff; doubles, with full jitter."
     )
+    POLICY_MAX_CONNECTIONS: Annotated[int, Field(ge=1, le=4096)] = Field(
+        256,
+        description="Policy calls one worker has in flight at once (its connections to the "
+        "policy server); the rest of its runs' turns wait for one.",
+    )
     SEARCH_URL: str = Field("http://127.0.0.1:8090", description="The search adapter's URL.")
     POLICY_CONSTRAINED_DECODING: Literal["off", "actions"] = Field(
         "off",

@@ -203,13 +203,17 @@ local length = redis.call('XLEN', KEYS[2])
 local pending = 0
 local summary = redis.pcall('XPENDING', KEYS[2], ARGV[1])
 if type(summary) == 'table' and not summary.err then pending = summary[1] end
--- The window's full buckets and the current one, so far: the last minute and a bit.
+-- The window's full buckets and the current one, so far: the last minute and a bit, or
+-- less when runs began to end within it (a new or long-idle system is not slower for
+-- the quiet part of the minute); never less than one bucket.
 local current = math.floor(now / BUCKET_MS)
-local ended = 0
+local ended, since = 0, nil
 for b = current - DRAIN_WINDOW_MS / BUCKET_MS, current do
-  ended = ended + tonumber(redis.call('GET', FINISHED .. b) or 0)
+  local n = tonumber(redis.call('GET', FINISHED .. b) or 0)
+  if n > 0 and not since then since = b * BUCKET_MS end
+  ended = ended + n
 end
-return {live, length, pending, ended, DRAIN_WINDOW_MS + now % BUCKET_MS}
+return {live, length, pending, ended, math.max(BUCKET_MS, now - (since or now))}
 """
 )
 
@@ -224,7 +228,8 @@ class Backlog(BaseModel):
     running: int
     """Delivered to a worker, not finished."""
     drain_per_s: float = 0.0
-    """Runs ended per second over the last minute (all workers): how fast the queue moves."""
+    """Runs ended per second (all workers) over the last minute, or since runs began to end
+    within it (at least 10 s): how fast the queue moves."""
 
     def wait_s(self) -> float | None:
         """How long a run queued now would wait for a worker, at the recent pace; None

@@ -6,6 +6,7 @@ async with SearchClient("http://127.0.0.1:8090") as search:
         print(result.error or [item.title for item in result.items])
 """
 
+import asyncio
 import base64
 from collections.abc import Sequence
 from types import TracebackType
@@ -48,6 +49,10 @@ def image_ref(sha256: str) -> ImageEntry:
     return ImageEntry(image=ImageRef(ref=sha256))
 
 
+CONNECTIONS = 100
+"""Batches in flight at once to the adapter (each waits there for the upstream cap)."""
+
+
 class SearchClient:
     """`timeout_s` bounds a whole batch; keep it above the adapter's worst case per entry
     (queue wait + every SerpAPI attempt and backoff: about 155 s with the defaults)."""
@@ -62,8 +67,11 @@ class SearchClient:
         self._http = http or httpx.AsyncClient(
             base_url=base_url.rstrip("/"),
             timeout=timeout_s,
-            limits=httpx.Limits(max_connections=100, max_keepalive_connections=100),
+            limits=httpx.Limits(max_connections=CONNECTIONS, max_keepalive_connections=CONNECTIONS),
         )
+        # Batches past the pool's size wait here, not in httpx's pool, which matches every
+        # queued request against every connection whenever one frees (quadratic).
+        self._slots = asyncio.Semaphore(CONNECTIONS)
 
     async def search(self, entries: Sequence[Entry], *, top_k: int = 3) -> SearchResponse:
         """One result per entry, in order; a failed entry has `error` set, the rest stand."""
@@ -71,7 +79,8 @@ class SearchClient:
         headers = {"content-type": "application/json"}
         propagate.inject(headers)
         try:
-            response = await self._http.post("/v1/search", content=body, headers=headers)
+            async with self._slots:
+                response = await self._http.post("/v1/search", content=body, headers=headers)
         except httpx.HTTPError as exc:
             raise SearchClientError(f"search adapter unreachable: {exc!r}") from exc
         if response.status_code != 200:
