@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 
 from PIL import Image, ImageDraw
-from redis.asyncio import Redis
+from redis.asyncio import BlockingConnectionPool, Redis
 
 from hypereyes.images import encode_jpeg
 from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
@@ -188,7 +188,12 @@ async def run(args: argparse.Namespace) -> None:
                 }
             )
             procs = [fake, adapter, sim, worker]
-            redis = Redis.from_url(redis_url)
+            # As the services' pools: callers wait for one of a few connections.
+            redis = Redis(
+                connection_pool=BlockingConnectionPool.from_url(
+                    redis_url, max_connections=32, timeout=120
+                )
+            )
             bench = Bench(OrchestratorClient(redis), args.ttft_ms / 1000, args.latency_ms / 1000)
             print(
                 f"T = {args.ttft_ms:g} ms per turn, L = {args.latency_ms:g} ms per search; "
