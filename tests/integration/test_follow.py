@@ -32,6 +32,13 @@ async def hub(store: RunStore) -> AsyncIterator[EventHub]:
         yield hub
 
 
+@pytest.fixture
+async def small_hub(store: RunStore) -> AsyncIterator[EventHub]:
+    """Its followers may have only two events waiting."""
+    async with EventHub(store, buffer=2) as hub:
+        yield hub
+
+
 WORKER = "worker-1"
 
 
@@ -107,13 +114,9 @@ async def test_a_finished_run_ends_at_once_wherever_it_is_resumed(
 
 
 async def test_a_follower_too_slow_for_its_buffer_is_cut_off_and_resumes_without_a_gap(
-    store: RunStore,
+    store: RunStore, small_hub: EventHub
 ) -> None:
-    async with EventHub(store, buffer=2) as hub:
-        await _cut_off_and_resumed(store, hub)
-
-
-async def _cut_off_and_resumed(store: RunStore, hub: EventHub) -> None:
+    hub = small_hub
     await running(store, "run_slow")
     following = hub.follow("run_slow", "0-0")
     written = [await write(store, "run_slow", events.TurnStarted(turn=0))]
