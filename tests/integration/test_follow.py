@@ -8,6 +8,7 @@ from collections.abc import AsyncIterator
 
 import pytest
 import redis
+from prometheus_client import REGISTRY
 from redis.asyncio import BlockingConnectionPool, Redis
 
 from hypereyes_orchestrator import events
@@ -61,6 +62,10 @@ def finished() -> events.RunFinished:
     return events.RunFinished.model_validate(
         RunResult.empty("cancelled", "ended"), from_attributes=True
     )
+
+
+def _sample(name: str) -> float:
+    return REGISTRY.get_sample_value(name) or 0.0
 
 
 async def collect(hub: EventHub, run_id: str, after: str = "0-0") -> list[str]:
@@ -126,6 +131,7 @@ async def test_a_follower_too_slow_for_its_buffer_is_cut_off_and_resumes_without
         return hub.followed == 1
 
     await eventually(queued, timeout_s=10, what="the run followed")
+    cut_off = _sample("hypereyes_follow_cut_off_total")
     for turn in range(1, 5):
         written.append(await write(store, "run_slow", events.TurnStarted(turn=turn)))
     written.append(await write(store, "run_slow", finished()))
@@ -135,6 +141,7 @@ async def test_a_follower_too_slow_for_its_buffer_is_cut_off_and_resumes_without
                 taken.append(event.id)
     resumed = await collect(hub, "run_slow", taken[-1])
     assert taken + resumed == written
+    assert _sample("hypereyes_follow_cut_off_total") == cut_off + 1
 
 
 async def test_events_published_while_the_connection_was_down_are_caught_up_from_the_stream(
@@ -146,6 +153,7 @@ async def test_events_published_while_the_connection_was_down_are_caught_up_from
     taken = [(await anext(following)).id]
     # The hub's pub/sub connection is cut; what is published until it is back is lost
     # to the channel, not to the follower.
+    resyncs = _sample("hypereyes_follow_resyncs_total")
     assert redis_sync.client_kill_filter(_type="pubsub") == 1
     for turn in range(1, 4):
         written.append(await write(store, "run_cut", events.TurnStarted(turn=turn)))
@@ -153,3 +161,4 @@ async def test_events_published_while_the_connection_was_down_are_caught_up_from
     async with asyncio.timeout(10):
         taken += [event.id async for event in following]
     assert taken == written
+    assert _sample("hypereyes_follow_resyncs_total") == resyncs + 1

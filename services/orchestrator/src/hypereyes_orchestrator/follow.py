@@ -26,6 +26,7 @@ from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from prometheus_client import Counter, Gauge
 from redis.asyncio.client import PubSub
 from redis.exceptions import RedisError
 
@@ -38,6 +39,17 @@ BUFFER = 1000
 """Events a follower may have waiting before it is too slow (a run has a few dozen)."""
 TEND_S = 0.1
 """How long after a run's last follower left its channel is unsubscribed."""
+
+
+# In the process that follows (a gateway replica): its /metrics.
+FOLLOWED = Gauge("hypereyes_follow_runs", "Runs this process follows (their channels subscribed).")
+CUT_OFF = Counter(
+    "hypereyes_follow_cut_off_total", "Followers cut off for reading too slowly for their buffer."
+)
+RESYNCS = Counter(
+    "hypereyes_follow_resyncs_total",
+    "Pub/sub reconnections, after each of which every follower caught up from the streams.",
+)
 
 
 class TooSlow(Exception):
@@ -101,6 +113,8 @@ class EventHub:
                 task.cancel()
         async with self._lock:
             await self._disconnect()
+            FOLLOWED.dec(len(self._channels))
+            self._channels.clear()
 
     async def follow(self, run_id: str, after: str) -> AsyncIterator[RunEvent]:
         """The run's events after the id `after`, until `run.finished`; at once nothing
@@ -158,6 +172,7 @@ class EventHub:
         channel = self._channels.get(name)
         if channel is None:
             channel = self._channels[name] = _Channel()
+            FOLLOWED.inc()
             channel.subscribing = asyncio.create_task(self._subscribe(name, channel))
         channel.followers.add(follower)
         self._idle.discard(name)
@@ -183,6 +198,7 @@ class EventHub:
         except BaseException:
             if self._channels.get(name) is channel:
                 del self._channels[name]  # the next follower tries again
+                FOLLOWED.dec()
             raise
         finally:
             channel.subscribing = None
@@ -231,6 +247,7 @@ class EventHub:
             self._idle.clear()
             for name in idle:
                 del self._channels[name]
+            FOLLOWED.dec(len(idle))
             pubsub = self._pubsub
             if pubsub is None:
                 return
@@ -264,6 +281,7 @@ class EventHub:
                 await self._barrier(self._pubsub, self._resync)
 
     def _resync(self) -> None:
+        RESYNCS.inc()
         for channel in self._channels.values():
             for follower in list(channel.followers):
                 _offer(follower, _Signal.RESYNC)
@@ -296,6 +314,7 @@ def _offer(follower: _Follower, item: RunEvent | _Signal) -> None:
     except asyncio.QueueFull:
         # Dropped whole, not with a gap: it resumes from the last event it took.
         follower.slow = True
+        CUT_OFF.inc()
         while not follower.queue.empty():
             follower.queue.get_nowait()
         follower.queue.put_nowait(_Signal.SLOW)
