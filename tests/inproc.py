@@ -1,42 +1,55 @@
-"""Our services as ASGI apps in the test's own event loop, reached over httpx's ASGI
-transport: no process and no port. Each app is built from a settings object (not the
-environment) and its lifespan runs as a server runs it (`asgi_lifespan`)."""
+"""Our services as apps in the test's own event loop, each served by uvicorn on a free
+loopback port (the clients under test speak aiohttp, over a socket): no process of their
+own. Each app is built from a settings object (not the environment); uvicorn runs its
+lifespan as a server does, and answers 500 for an exception in it."""
 
+import asyncio
 import contextlib
 import gc
+import socket
 from collections.abc import AsyncIterator
 from typing import Any
 
 import httpx
-from asgi_lifespan import LifespanManager
+import uvicorn
 
 from hypereyes_policy_sim.app import create_app as create_policy_sim
 from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_search.app import create_app as create_search_adapter
 from hypereyes_search.settings import SearchSettings
-
-POLICY_SIM_URL = "http://policy-sim/v1"
-"""The base URL of an in-process policy-sim (a name only: nothing listens there)."""
-SEARCH_ADAPTER_URL = "http://search-adapter"
+from tests.waits import eventually
 
 
 @contextlib.asynccontextmanager
-async def serve(app: Any, base_url: str) -> AsyncIterator[httpx.AsyncClient]:
-    """An httpx client whose requests go to `app`, started and, on exit, shut down.
+async def serve(app: Any, path: str = "") -> AsyncIterator[httpx.AsyncClient]:
+    """An httpx client of `app` (base URL: where it listens, then `path`), started and,
+    on exit, shut down."""
+    listening = socket.socket()
+    listening.bind(("127.0.0.1", 0))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+    serving = asyncio.create_task(server.serve(sockets=[listening]))
 
-    An exception in the app becomes a 500, as a server would answer, rather than being
-    raised into the client: the code under test sees what it would see over a socket."""
-    async with LifespanManager(app) as manager:
-        transport = httpx.ASGITransport(manager.app, raise_app_exceptions=False)
-        async with httpx.AsyncClient(transport=transport, base_url=base_url) as http:
+    async def started() -> bool:
+        if serving.done():
+            serving.result()  # it failed to start: say why
+        return server.started
+
+    try:
+        await eventually(started, timeout_s=30, what="the in-process server to start")
+        port = listening.getsockname()[1]
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}{path}") as http:
             yield http
+    finally:
+        server.should_exit = True
+        await serving
+        listening.close()
 
 
 @contextlib.asynccontextmanager
 async def search_adapter(settings: SearchSettings) -> AsyncIterator[httpx.AsyncClient]:
     """The search adapter; it opens `settings.REDIS_URL` in its lifespan."""
     try:
-        async with serve(create_search_adapter(settings), SEARCH_ADAPTER_URL) as http:
+        async with serve(create_search_adapter(settings)) as http:
             yield http
     finally:
         # Its start-up freezes every live object out of GC scans: right for a service,
@@ -46,4 +59,4 @@ async def search_adapter(settings: SearchSettings) -> AsyncIterator[httpx.AsyncC
 
 def policy_sim(settings: SimSettings) -> contextlib.AbstractAsyncContextManager[httpx.AsyncClient]:
     """policy-sim; the client's base URL is the OpenAI API's (`…/v1`), as POLICY_URL is."""
-    return serve(create_policy_sim(settings), POLICY_SIM_URL)
+    return serve(create_policy_sim(settings), "/v1")

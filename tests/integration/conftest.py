@@ -73,7 +73,8 @@ class EngineFactory(Protocol):
 @pytest.fixture
 async def engine_for(adapter_app: httpx.AsyncClient) -> AsyncIterator[EngineFactory]:
     """Engines (`engine_for(policy, search)`): each service is a URL (a process, a closed
-    port) or a client of an in-process app (`sim_app`, `adapter_app`, the default search)."""
+    port) or a client of an in-process app (`sim_app`, `adapter_app`, the default search),
+    whose base URL the engine's own clients use."""
     opened: list[PolicyClient | SearchClient] = []
 
     def make(
@@ -87,16 +88,9 @@ async def engine_for(adapter_app: httpx.AsyncClient) -> AsyncIterator[EngineFact
             POLICY_URL=policy_url, POLICY_MAX_RETRIES=retries, POLICY_BACKOFF_S=0.01
         )
         search = adapter_app if search is None else search
-        if isinstance(policy, str):
-            policy_client = PolicyClient(settings)
-            opened.append(policy_client)
-        else:  # its fixture closes it
-            policy_client = PolicyClient(settings, http=policy)
-        if isinstance(search, str):
-            search_client = SearchClient(search)
-            opened.append(search_client)
-        else:
-            search_client = SearchClient(str(search.base_url), http=search)
+        policy_client = PolicyClient(settings)
+        search_client = SearchClient(search if isinstance(search, str) else str(search.base_url))
+        opened.extend((policy_client, search_client))
         return Engine(policy_client, search_client)
 
     yield make

@@ -19,8 +19,8 @@ import pytest
 
 ROOT = Path(__file__).parents[2]
 WORKSPACE = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["uv"]["workspace"]
-SEARCH_SERVER = {"aiohttp", "bm25s", "pystemmer", "imagehash", "numpy"}
-"""The search adapter's own: its index, its image hashes, its SerpAPI client."""
+SEARCH_SERVER = {"bm25s", "pystemmer", "imagehash", "numpy"}
+"""The search adapter's own: its index, its image hashes."""
 
 
 def _member(path: str) -> tuple[str, list[str]]:

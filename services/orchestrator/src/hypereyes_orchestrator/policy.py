@@ -9,7 +9,7 @@ import asyncio
 from dataclasses import dataclass
 from typing import Any
 
-import httpx
+import aiohttp
 from opentelemetry import trace
 from pydantic import TypeAdapter, ValidationError
 from tenacity import AsyncRetrying, retry_if_exception, stop_after_attempt, wait_random_exponential
@@ -54,18 +54,24 @@ class Completion:
 
 
 class PolicyClient:
-    def __init__(self, settings: OrchestratorSettings, http: httpx.AsyncClient | None = None):
+    """HTTP is aiohttp: a worker has hundreds of turns in flight, and httpx's pool scans
+    every connection on each request (about 15 ms of CPU per request at 256 connections
+    against 0.3 ms for aiohttp's, measured)."""
+
+    def __init__(self, settings: OrchestratorSettings):
         self._settings = settings
-        slots = settings.POLICY_MAX_CONNECTIONS
-        self._http = http or httpx.AsyncClient(
-            base_url=settings.POLICY_URL.rstrip("/"),
-            timeout=settings.POLICY_TIMEOUT_S,
-            limits=httpx.Limits(max_connections=slots, max_keepalive_connections=slots),
-        )
-        # Turns past the pool's size wait here, not in httpx's pool: that one matches every
-        # queued request against every connection whenever one frees (quadratic: a worker
-        # of 1,000 runs spent its whole core on it).
-        self._slots = asyncio.Semaphore(slots)
+        self._url = f"{settings.POLICY_URL.rstrip('/')}/chat/completions"
+        self._session: aiohttp.ClientSession | None = None
+
+    def _http(self) -> aiohttp.ClientSession:
+        # Created on first use: an aiohttp session belongs to the running event loop.
+        # Turns past the limit wait for a connection (no timeout: the run's own bounds it).
+        if self._session is None:
+            self._session = aiohttp.ClientSession(
+                connector=aiohttp.TCPConnector(limit=self._settings.POLICY_MAX_CONNECTIONS),
+                timeout=aiohttp.ClientTimeout(sock_read=self._settings.POLICY_TIMEOUT_S),
+            )
+        return self._session
 
     @property
     def model(self) -> str:
@@ -121,26 +127,21 @@ class PolicyClient:
             content = await asyncio.to_thread(
                 request.model_dump_json, exclude_unset=True, exclude_none=True
             )
-            async with self._slots:
-                response = await self._http.post(
-                    "/chat/completions",
-                    content=content,
-                    headers={"content-type": "application/json"},
-                )
-        except httpx.TimeoutException:
+            headers = {"content-type": "application/json"}
+            async with self._http().post(self._url, data=content, headers=headers) as response:
+                status, body = response.status, await response.read()
+        except TimeoutError:
             raise _Retryable(
                 f"the policy timed out after {self._settings.POLICY_TIMEOUT_S:g} s"
             ) from None
-        except httpx.TransportError as exc:
+        except aiohttp.ClientError as exc:
             raise _Retryable(f"the policy is unreachable ({type(exc).__name__})") from None
-        if response.status_code == 429 or response.status_code >= 500:
-            raise _Retryable(f"the policy answered {response.status_code}")
-        if response.status_code != 200:
-            raise PolicyError(
-                f"the policy refused the turn ({response.status_code}): {_error(response)}"
-            )
+        if status == 429 or status >= 500:
+            raise _Retryable(f"the policy answered {status}")
+        if status != 200:
+            raise PolicyError(f"the policy refused the turn ({status}): {_error(body)}")
         try:
-            answer = ChatCompletion.model_validate_json(response.content)
+            answer = ChatCompletion.model_validate_json(body)
             choice = answer.choices[0]
         except (ValidationError, IndexError):
             raise PolicyError("the policy's answer is not a chat completion") from None
@@ -154,12 +155,14 @@ class PolicyClient:
         )
 
     async def aclose(self) -> None:
-        await self._http.aclose()
+        if self._session is not None:
+            await self._session.close()
+            self._session = None
 
 
-def _error(response: httpx.Response) -> str:
+def _error(body: bytes) -> str:
     """The message of an OpenAI-shaped error body, else the start of the body."""
     try:
-        return OpenAIErrorResponse.model_validate_json(response.content).error.message
+        return OpenAIErrorResponse.model_validate_json(body).error.message
     except ValidationError:
-        return response.text[:200]
+        return body[:200].decode(errors="replace")

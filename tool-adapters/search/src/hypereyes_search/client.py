@@ -6,13 +6,13 @@ async with SearchClient("http://127.0.0.1:8090") as search:
         print(result.error or [item.title for item in result.items])
 """
 
-import asyncio
 import base64
+import json
 from collections.abc import Sequence
 from types import TracebackType
 from typing import Self
 
-import httpx
+import aiohttp
 from opentelemetry import propagate
 from pydantic import ValidationError
 
@@ -55,23 +55,25 @@ CONNECTIONS = 100
 
 class SearchClient:
     """`timeout_s` bounds a whole batch; keep it above the adapter's worst case per entry
-    (queue wait + every SerpAPI attempt and backoff: about 155 s with the defaults)."""
+    (queue wait + every SerpAPI attempt and backoff: about 155 s with the defaults).
 
-    def __init__(
-        self,
-        base_url: str,
-        *,
-        timeout_s: float = 300.0,
-        http: httpx.AsyncClient | None = None,
-    ) -> None:
-        self._http = http or httpx.AsyncClient(
-            base_url=base_url.rstrip("/"),
-            timeout=timeout_s,
-            limits=httpx.Limits(max_connections=CONNECTIONS, max_keepalive_connections=CONNECTIONS),
-        )
-        # Batches past the pool's size wait here, not in httpx's pool, which matches every
-        # queued request against every connection whenever one frees (quadratic).
-        self._slots = asyncio.Semaphore(CONNECTIONS)
+    HTTP is aiohttp: a worker has hundreds of runs in flight, and httpx's pool scans every
+    connection on each request (about 15 ms of CPU per request at 256 connections against
+    0.3 ms for aiohttp's, measured)."""
+
+    def __init__(self, base_url: str, *, timeout_s: float = 300.0) -> None:
+        self._url = f"{base_url.rstrip('/')}/v1/search"
+        self._timeout_s = timeout_s
+        self._session: aiohttp.ClientSession | None = None
+
+    def _http(self) -> aiohttp.ClientSession:
+        # Created on first use: an aiohttp session belongs to the running event loop.
+        if self._session is None:
+            self._session = aiohttp.ClientSession(
+                connector=aiohttp.TCPConnector(limit=CONNECTIONS),
+                timeout=aiohttp.ClientTimeout(total=self._timeout_s),
+            )
+        return self._session
 
     async def search(self, entries: Sequence[Entry], *, top_k: int = 3) -> SearchResponse:
         """One result per entry, in order; a failed entry has `error` set, the rest stand."""
@@ -79,19 +81,21 @@ class SearchClient:
         headers = {"content-type": "application/json"}
         propagate.inject(headers)
         try:
-            async with self._slots:
-                response = await self._http.post("/v1/search", content=body, headers=headers)
-        except httpx.HTTPError as exc:
+            async with self._http().post(self._url, data=body, headers=headers) as response:
+                status, content = response.status, await response.read()
+        except (aiohttp.ClientError, TimeoutError) as exc:
             raise SearchClientError(f"search adapter unreachable: {exc!r}") from exc
-        if response.status_code != 200:
-            raise _error(response)
+        if status != 200:
+            raise _error(status, content)
         try:
-            return SearchResponse.model_validate_json(response.content)
+            return SearchResponse.model_validate_json(content)
         except ValidationError as exc:
             raise SearchClientError(f"search adapter sent an invalid response: {exc}") from exc
 
     async def aclose(self) -> None:
-        await self._http.aclose()
+        if self._session is not None:
+            await self._session.close()
+            self._session = None
 
     async def __aenter__(self) -> Self:
         return self
@@ -105,14 +109,12 @@ class SearchClient:
         await self.aclose()
 
 
-def _error(response: httpx.Response) -> SearchClientError:
+def _error(status: int, content: bytes) -> SearchClientError:
     try:
-        detail = response.json()["error"]
+        detail = json.loads(content)["error"]
         message, kind = str(detail["message"]), str(detail["type"])
     except (ValueError, KeyError, TypeError):
-        message, kind = response.text[:200] or response.reason_phrase, None
+        message, kind = content[:200].decode(errors="replace") or f"HTTP {status}", None
     return SearchClientError(
-        f"search adapter answered {response.status_code}: {message}",
-        status=response.status_code,
-        type=kind,
+        f"search adapter answered {status}: {message}", status=status, type=kind
     )
