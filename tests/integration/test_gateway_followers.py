@@ -71,6 +71,11 @@ def hx(crowd: Crowd, tmp_path: Path) -> Iterator[Stack]:
         GATEWAY_MAX_CONCURRENT_RUNS=crowd.clients,
         GATEWAY_RATE_LIMIT_RPM=100_000,
         GATEWAY_MAX_BACKLOG=crowd.clients,
+        # Two cores run the thousand clients' commands, the worker and this test's own
+        # clients: once in a while a command waits for one of the 16 connections past the
+        # 5-s default, a 503 by design (the overload path: test_overload.py). The bound
+        # under test here is the number of connections, not that wait.
+        REDIS_POOL_TIMEOUT_S=30,
     ) as running:
         yield running
 
