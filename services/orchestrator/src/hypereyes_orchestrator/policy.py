@@ -14,6 +14,7 @@ from opentelemetry import trace
 from pydantic import TypeAdapter, ValidationError
 from tenacity import AsyncRetrying, retry_if_exception, stop_after_attempt, wait_random_exponential
 
+from hypereyes.http_session import HttpSession
 from hypereyes.openai_chat import (
     ChatCompletion,
     ChatMessage,
@@ -54,24 +55,16 @@ class Completion:
 
 
 class PolicyClient:
-    """HTTP is aiohttp: a worker has hundreds of turns in flight, and httpx's pool scans
-    every connection on each request (about 15 ms of CPU per request at 256 connections
-    against 0.3 ms for aiohttp's, measured)."""
-
     def __init__(self, settings: OrchestratorSettings):
         self._settings = settings
         self._url = f"{settings.POLICY_URL.rstrip('/')}/chat/completions"
-        self._session: aiohttp.ClientSession | None = None
-
-    def _http(self) -> aiohttp.ClientSession:
-        # Created on first use: an aiohttp session belongs to the running event loop.
-        # Turns past the limit wait for a connection (no timeout: the run's own bounds it).
-        if self._session is None:
-            self._session = aiohttp.ClientSession(
-                connector=aiohttp.TCPConnector(limit=self._settings.POLICY_MAX_CONNECTIONS),
-                timeout=aiohttp.ClientTimeout(sock_read=self._settings.POLICY_TIMEOUT_S),
-            )
-        return self._session
+        # A turn past the connection limit waits for one, unbounded here: the run's own
+        # timeout bounds it. Connecting and each read are bounded.
+        timeout_s = settings.POLICY_TIMEOUT_S
+        self._http = HttpSession(
+            limit=settings.POLICY_MAX_CONNECTIONS,
+            timeout=aiohttp.ClientTimeout(sock_connect=timeout_s, sock_read=timeout_s),
+        )
 
     @property
     def model(self) -> str:
@@ -155,9 +148,7 @@ class PolicyClient:
         )
 
     async def aclose(self) -> None:
-        if self._session is not None:
-            await self._session.close()
-            self._session = None
+        await self._http.aclose()
 
 
 def _error(body: bytes) -> str:

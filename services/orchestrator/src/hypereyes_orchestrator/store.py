@@ -353,7 +353,7 @@ class RunStore:
         last = after
         for entry, fields in entries:
             last = entry.decode()
-            event = decode_event(last, fields)
+            event = _event(last, fields.get(b"data"))
             if event is not None:
                 events.append(event)
             if fields.get(b"type") == b"run.finished":
@@ -582,18 +582,20 @@ def _claim(answer: Any) -> Claim:
     return _CLAIMS[int(answer)]
 
 
-def decode_event(entry: str, fields: dict[bytes, bytes]) -> RunEvent | None:
-    """An entry of a run's event stream as its event; None for one that isn't ours."""
+def _event(entry: str, data: bytes | None) -> RunEvent | None:
+    """An event read back (its id, its `data`); None for one that isn't ours."""
+    if data is None:
+        return None
     try:
-        return RunEvent(id=entry, data=EVENT.validate_json(fields[b"data"]))
-    except (KeyError, ValidationError):
+        return RunEvent(id=entry, data=EVENT.validate_json(data))
+    except ValidationError:
         return None  # not one of ours: skipped rather than ending the reader
 
 
 def decode_live(message: bytes) -> RunEvent | None:
     """A message of a run's live channel (`{entry id} {data}`) as its event."""
     entry, _, data = message.partition(b" ")
-    return decode_event(entry.decode(errors="replace"), {b"data": data})
+    return _event(entry.decode(errors="replace"), data)
 
 
 def _delivery(entry: bytes | str, fields: dict[bytes, bytes] | None) -> Delivery:

@@ -16,6 +16,7 @@ import aiohttp
 from opentelemetry import propagate
 from pydantic import ValidationError
 
+from hypereyes.http_session import HttpSession
 from hypereyes_search.api import (
     Entry,
     ImageData,
@@ -55,25 +56,11 @@ CONNECTIONS = 100
 
 class SearchClient:
     """`timeout_s` bounds a whole batch; keep it above the adapter's worst case per entry
-    (queue wait + every SerpAPI attempt and backoff: about 155 s with the defaults).
-
-    HTTP is aiohttp: a worker has hundreds of runs in flight, and httpx's pool scans every
-    connection on each request (about 15 ms of CPU per request at 256 connections against
-    0.3 ms for aiohttp's, measured)."""
+    (queue wait + every SerpAPI attempt and backoff: about 155 s with the defaults)."""
 
     def __init__(self, base_url: str, *, timeout_s: float = 300.0) -> None:
         self._url = f"{base_url.rstrip('/')}/v1/search"
-        self._timeout_s = timeout_s
-        self._session: aiohttp.ClientSession | None = None
-
-    def _http(self) -> aiohttp.ClientSession:
-        # Created on first use: an aiohttp session belongs to the running event loop.
-        if self._session is None:
-            self._session = aiohttp.ClientSession(
-                connector=aiohttp.TCPConnector(limit=CONNECTIONS),
-                timeout=aiohttp.ClientTimeout(total=self._timeout_s),
-            )
-        return self._session
+        self._http = HttpSession(limit=CONNECTIONS, timeout=aiohttp.ClientTimeout(total=timeout_s))
 
     async def search(self, entries: Sequence[Entry], *, top_k: int = 3) -> SearchResponse:
         """One result per entry, in order; a failed entry has `error` set, the rest stand."""
@@ -93,9 +80,7 @@ class SearchClient:
             raise SearchClientError(f"search adapter sent an invalid response: {exc}") from exc
 
     async def aclose(self) -> None:
-        if self._session is not None:
-            await self._session.close()
-            self._session = None
+        await self._http.aclose()
 
     async def __aenter__(self) -> Self:
         return self

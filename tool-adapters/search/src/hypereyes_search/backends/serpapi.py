@@ -31,6 +31,7 @@ from tenacity import (
     wait_random_exponential,
 )
 
+from hypereyes.http_session import HttpSession
 from hypereyes_search import metrics
 from hypereyes_search.api import SearchItem
 from hypereyes_search.backends.base import BackendError, ImageQuery
@@ -95,7 +96,9 @@ class SerpApiBackend:
             reset_s=settings.SEARCH_BREAKER_RESET_S,
         )
         self._url = settings.SERPAPI_BASE_URL.rstrip("/") + "/search.json"
-        self._session: aiohttp.ClientSession | None = None
+        self._http = HttpSession(
+            limit=0, timeout=aiohttp.ClientTimeout(total=settings.SERPAPI_TIMEOUT_S)
+        )
         self._locale = {
             k: v for k, v in (("hl", settings.SERPAPI_HL), ("gl", settings.SERPAPI_GL)) if v
         }
@@ -173,16 +176,6 @@ class SerpApiBackend:
         except Overloaded as exc:
             raise BackendError("overloaded", str(exc)) from None
 
-    def _http(self) -> aiohttp.ClientSession:
-        # Created on first use: an aiohttp session belongs to the running event loop.
-        if self._session is None:
-            self._session = aiohttp.ClientSession(
-                timeout=aiohttp.ClientTimeout(total=self._settings.SERPAPI_TIMEOUT_S),
-                connector=aiohttp.TCPConnector(limit=0, limit_per_host=0),
-                trust_env=False,
-            )
-        return self._session
-
     async def _request(self, params: dict[str, str]) -> dict[str, Any]:
         engine = params["engine"]
         try:
@@ -222,8 +215,7 @@ class SerpApiBackend:
         return text.replace(self._key, "[redacted]")
 
     async def aclose(self) -> None:
-        if self._session is not None:
-            await self._session.close()
+        await self._http.aclose()
 
 
 def _json_object(body: bytes) -> dict[str, Any]:
