@@ -16,6 +16,7 @@ WORKDIR /app
 COPY pyproject.toml uv.lock .python-version ./
 # Every workspace member: uv needs them all to resolve the lock; it installs one.
 COPY cli cli
+COPY eval eval
 COPY gateway gateway
 COPY services services
 COPY tool-adapters tool-adapters

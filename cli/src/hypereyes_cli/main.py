@@ -1,10 +1,12 @@
-"""The `hypereyes` command: `up` runs the stack here, `ask` asks it a question."""
+"""The `hypereyes` command: `up` runs the stack here, `ask` asks it a question, `eval`
+evaluates a deployment on a benchmark."""
 
 import argparse
 import os
 import sys
 from pathlib import Path
 
+from hypereyes_cli import evaluate
 from hypereyes_cli.ask import AskError, api_key, ask
 from hypereyes_cli.up import Ports, up
 
@@ -30,10 +32,14 @@ def main(argv: list[str] | None = None) -> None:
     ask_parser.add_argument("--key", help="API key (default: HYPEREYES_API_KEY, the dev key)")
     ask_parser.add_argument("--session", help="a session id: a follow-up question")
     ask_parser.add_argument("--json", action="store_true", help="print the answer as JSON")
+    evaluate.add_parser(commands)
     args = parser.parse_args(argv)
     if args.command == "up":
         ports = Ports(args.search_port, args.policy_port, args.worker_port, args.gateway_port)
         up(args.host, ports)
+        return
+    if args.command == "eval":
+        evaluate.main(args)
         return
     try:
         ask(

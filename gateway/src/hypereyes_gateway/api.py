@@ -6,6 +6,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hypereyes_orchestrator.api import RunInfo, RunResult, TurnRecord
 from hypereyes_orchestrator.api import RunStatus as FinalStatus
+from hypereyes_search.api import CacheControl
 
 RunStatus = Literal["queued", "running"] | FinalStatus
 
@@ -32,6 +33,9 @@ class AskOptions(BaseModel):
     max_turns: Annotated[int, Field(ge=1, le=50)] = 9
     max_tool_calls: Annotated[int, Field(ge=0, le=49)] = 8
     temperature: Annotated[float, Field(ge=0, le=2)] = 0.0
+    seed: int | None = None
+    search_cache: CacheControl | None = None
+    """Record into or replay from an evaluation's own search cache (`hypereyes eval`)."""
     stream: bool = False
     include_trajectory: bool = False
     timeout_s: Annotated[float, Field(gt=0, le=3600)] = 300.0

@@ -84,6 +84,7 @@ class Gateway:
 
     async def submit(self, key_id: str, ask: Ask) -> Submitted:
         """Check, admit and queue `ask`."""
+        self._may_record(ask.options)
         # What the request itself carries, bounded before it counts against the key.
         carried = self._inputs.context(ask.history, param=ask.question_param)
         self._inputs.count(len(ask.images), param=ask.image_param)
@@ -127,6 +128,18 @@ class Gateway:
         )
         metrics.RUNS.labels(ask.api).inc()
         return Submitted(run_id, metadata.get("session_id"))
+
+    def _may_record(self, options: RunOptions) -> None:
+        cache = options.search_cache
+        if cache is None or cache.mode != "record" or self._settings.GATEWAY_SEARCH_RECORDING:
+            return
+        raise ApiError(
+            403,
+            "this gateway does not record evaluations' searches (GATEWAY_SEARCH_RECORDING "
+            "is off): replay a recorded namespace, or leave `search_cache` out",
+            param="options.search_cache",
+            reason="recording",
+        )
 
     async def info(self, key_id: str, run_id: str) -> RunInfo:
         try:

@@ -25,6 +25,10 @@ _ERRORS: dict[int, dict[str, Any]] = {
         "description": "No valid API key: send `Authorization: Bearer <key>`.",
         "headers": {"WWW-Authenticate": {"schema": {"type": "string"}}},
     },
+    403: {
+        "description": "Not allowed here: recording an evaluation's searches on a gateway "
+        "that does not (`GATEWAY_SEARCH_RECORDING`)."
+    },
     404: {"description": "No such run, session or model (unknown, expired, or another key's)."},
     409: {
         "description": "The session's last question is still being answered: ask the "

@@ -70,6 +70,11 @@ class GatewaySettings(RunStoreSettings):
     GATEWAY_FETCH_MAX_REDIRECTS: Annotated[int, Field(ge=0, le=10)] = Field(
         3, description="Redirects followed when fetching an image URL."
     )
+    GATEWAY_SEARCH_RECORDING: bool = Field(
+        True,
+        description="Whether `/v1/ask` may record an evaluation's searches "
+        "(`options.search_cache.mode: record`, kept with no TTL); replaying is always allowed.",
+    )
     GATEWAY_SESSION_TTL_S: Annotated[int, Field(ge=60)] = Field(
         3600, description="How long a session (its images and Q&A) is kept after its last use."
     )

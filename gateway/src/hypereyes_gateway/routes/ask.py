@@ -28,7 +28,7 @@ router = APIRouter(tags=["ask"])
             "events.",
             queued=True,
         ),
-        **errors(400, 401, 404, 409, 410, 413, 415, 422, 429, 503, 504),
+        **errors(400, 401, 403, 404, 409, 410, 413, 415, 422, 429, 503, 504),
     },
     openapi_extra=forms.ASK_BODY,
 )
@@ -72,7 +72,12 @@ async def _queued_then(submitted: Submitted, events: AsyncIterator[bytes]) -> As
 
 def _run_options(options: AskOptions) -> RunOptions:
     return RunOptions(
-        **options.model_dump(include={"max_turns", "max_tool_calls", "temperature", "timeout_s"})
+        max_turns=options.max_turns,
+        max_tool_calls=options.max_tool_calls,
+        temperature=options.temperature,
+        seed=options.seed,
+        timeout_s=options.timeout_s,
+        search_cache=options.search_cache,
     )
 
 

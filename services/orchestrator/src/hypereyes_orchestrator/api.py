@@ -7,6 +7,7 @@ from pydantic import BaseModel, ConfigDict, Field, computed_field
 
 from hypereyes.protocol.observations import ProfileName
 from hypereyes.protocol.prompts import SystemPrompt
+from hypereyes_search.api import CacheControl
 
 RunStatus = Literal["completed", "budget_exhausted", "failed", "cancelled", "timeout"]
 FINAL_STATUSES: frozenset[str] = frozenset(get_args(RunStatus))
@@ -30,6 +31,8 @@ class RunOptions(BaseModel):
     top_k: Annotated[int, Field(ge=1, le=10)] = 3
     profile: ProfileName = "hypereyes"
     system_prompt: SystemPrompt = "ugs"
+    search_cache: CacheControl | None = None
+    """Record into or replay from an evaluation's own search cache (`hypereyes eval`)."""
 
 
 class Usage(BaseModel):

@@ -256,6 +256,7 @@ class Engine:
                 top_k=options.top_k,
                 max_images=options.max_images,
                 started=started,
+                cache=options.search_cache,
             )
         finally:  # an interrupted round's time is tool time too
             tools_s = time.monotonic() - began

@@ -22,7 +22,7 @@ from hypereyes_orchestrator.api import SearchRecord, ToolRecord
 from hypereyes_orchestrator.conversation import Parts, image_part
 from hypereyes_orchestrator.events import Region, SearchOutcome, ToolStarted
 from hypereyes_orchestrator.state import Crop, ImageRegistry
-from hypereyes_search.api import Entry, EntryResult
+from hypereyes_search.api import CacheControl, Entry, EntryResult
 from hypereyes_search.client import SearchClient, SearchClientError, image_bytes, text
 
 ADAPTER_BATCH = 32
@@ -104,6 +104,7 @@ async def run_round(
     top_k: int,
     max_images: int,
     started: Started,
+    cache: CacheControl | None = None,
 ) -> Round:
     searches: list[_Search] = []
     plans: list[_Plan] = []
@@ -127,7 +128,9 @@ async def run_round(
                 for n, (call, plan) in enumerate(zip(calls, plans, strict=True))
             ]
         )
-        parts, _ = await asyncio.gather(_encode(attach), _search_all(search, searches, top_k))
+        parts, _ = await asyncio.gather(
+            _encode(attach), _search_all(search, searches, top_k, cache)
+        )
     finally:
         for index, span in enumerate(spans):
             mine = [s for s in searches if s.call == index]
@@ -267,13 +270,15 @@ async def _encode(crops: dict[str, Image.Image]) -> Parts:
     return dict(zip(crops, encoded, strict=True))
 
 
-async def _search_all(search: SearchClient, searches: list[_Search], top_k: int) -> None:
+async def _search_all(
+    search: SearchClient, searches: list[_Search], top_k: int, cache: CacheControl | None
+) -> None:
     sent = [s for s in searches if s.send]
     chunks = [sent[i : i + ADAPTER_BATCH] for i in range(0, len(sent), ADAPTER_BATCH)]
 
     async def one(chunk: list[_Search]) -> None:
         try:
-            response = await search.search([s.entry for s in chunk], top_k=top_k)
+            response = await search.search([s.entry for s in chunk], top_k=top_k, cache=cache)
         except SearchClientError as exc:
             for s in chunk:
                 s.error = str(exc)

@@ -69,6 +69,18 @@ Entry = Annotated[
 ]
 
 
+class CacheControl(_Strict):
+    """An evaluation's own cache: its results kept apart, under `namespace`, with no TTL.
+
+    `record` reads the namespace and stores every upstream result there for good;
+    `replay` reads it and never goes upstream (a search it lacks fails as `cache_miss`)."""
+
+    mode: Literal["record", "replay"]
+    namespace: Annotated[str, Field(pattern=r"^[A-Za-z0-9._-]{1,64}$")] = Field(
+        description="Letters, digits, `.`, `_`, `-`; one per benchmark, say."
+    )
+
+
 class SearchRequest(_Strict):
     entries: list[Entry] = Field(
         max_length=MAX_ENTRIES,
@@ -76,6 +88,11 @@ class SearchRequest(_Strict):
         f"at most {MAX_ENTRIES}).",
     )
     top_k: Annotated[int, Field(ge=1, le=10)] = 3
+    cache: CacheControl | None = Field(
+        default=None,
+        description="Record into or replay from an evaluation's cache; the shared cache "
+        "when absent. An adapter in replay mode (SEARCH_CACHE_MODE) replays either way.",
+    )
 
 
 class SearchItem(BaseModel):

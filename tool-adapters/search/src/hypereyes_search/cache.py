@@ -9,6 +9,10 @@ random token; storing the result and releasing the lock is one round trip.
 
 Modes: `normal` stores with the kind's TTL; `record` stores with no TTL, keeping every
 result for a reproducible evaluation set; `replay` never stores and never goes upstream.
+The adapter has one mode (`SEARCH_CACHE_MODE`); a request may ask for `record` or
+`replay` in a namespace of its own (`CacheControl`, an evaluation's), whose keys are
+`hx:search:v1:ns:{namespace}:{backend}:{kind}:{digest}`. An adapter in `replay` replays
+every request.
 """
 
 import hashlib
@@ -22,7 +26,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ValidationError
 from redis.asyncio import Redis
 
-from hypereyes_search.api import SearchItem
+from hypereyes_search.api import CacheControl, SearchItem
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +95,13 @@ class SearchCache:
         self._get_or_lock = redis.register_script(_GET_OR_LOCK)
         self._store_and_unlock = redis.register_script(_STORE_AND_UNLOCK)
 
-    def key(self, kind: Kind, query: str, top_k: int) -> str:
+    def mode_for(self, control: CacheControl | None) -> CacheMode:
+        """The mode a request gets: its own, unless the adapter only replays."""
+        if control is None or self.mode == "replay":
+            return self.mode
+        return control.mode
+
+    def key(self, kind: Kind, query: str, top_k: int, namespace: str | None = None) -> str:
         """`query` is the normalized text, or the image's sha256."""
         material = json.dumps(
             {"q": query, "top_k": top_k, "options": self._options},
@@ -99,7 +109,8 @@ class SearchCache:
             ensure_ascii=False,
         )
         digest = hashlib.sha256(material.encode()).hexdigest()
-        return f"{_PREFIX}{self._backend}:{kind}:{digest}"
+        space = "" if namespace is None else f"ns:{namespace}:"
+        return f"{_PREFIX}{space}{self._backend}:{kind}:{digest}"
 
     @staticmethod
     def lock_key(key: str) -> str:
@@ -137,12 +148,13 @@ class SearchCache:
         await self._unlock(keys=[self.lock_key(key)], args=[token])
 
     async def put_and_unlock(
-        self, key: str, kind: Kind, items: list[SearchItem], token: str
+        self, key: str, kind: Kind, items: list[SearchItem], token: str, *, keep: bool
     ) -> None:
-        """Store `items` (as the mode says) and release the lock, in one round trip.
+        """Store `items` (for good when `keep`, as `record` does; else with the kind's TTL)
+        and release the lock, in one round trip.
 
         The result lands before the lock goes, so whoever waits on the lock finds it.
         """
         value = CachedResult(stored_at=time.time(), items=items).model_dump_json()
-        ttl = "keep" if self.mode == "record" else str(self._ttl_s[kind])
+        ttl = "keep" if keep else str(self._ttl_s[kind])
         await self._store_and_unlock(keys=[key, self.lock_key(key)], args=[value, token, ttl])

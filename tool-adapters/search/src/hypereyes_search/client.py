@@ -18,6 +18,7 @@ from pydantic import ValidationError
 
 from hypereyes.http_session import HttpSession
 from hypereyes_search.api import (
+    CacheControl,
     Entry,
     ImageData,
     ImageEntry,
@@ -62,9 +63,13 @@ class SearchClient:
         self._url = f"{base_url.rstrip('/')}/v1/search"
         self._http = HttpSession(limit=CONNECTIONS, timeout=aiohttp.ClientTimeout(total=timeout_s))
 
-    async def search(self, entries: Sequence[Entry], *, top_k: int = 3) -> SearchResponse:
-        """One result per entry, in order; a failed entry has `error` set, the rest stand."""
-        body = SearchRequest(entries=list(entries), top_k=top_k).model_dump_json()
+    async def search(
+        self, entries: Sequence[Entry], *, top_k: int = 3, cache: CacheControl | None = None
+    ) -> SearchResponse:
+        """One result per entry, in order; a failed entry has `error` set, the rest stand.
+        `cache` records into or replays from an evaluation's own cache."""
+        request = SearchRequest(entries=list(entries), top_k=top_k, cache=cache)
+        body = request.model_dump_json(exclude_none=True)
         headers = {"content-type": "application/json"}
         propagate.inject(headers)
         try:

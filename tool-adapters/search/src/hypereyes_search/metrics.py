@@ -19,6 +19,11 @@ BATCH_ENTRIES = Histogram(
 )
 CACHE_HITS = Counter("hypereyes_search_cache_hits_total", "Cache hits, by kind.", ["kind"])
 CACHE_MISSES = Counter("hypereyes_search_cache_misses_total", "Cache misses, by kind.", ["kind"])
+EVAL_CACHE_ENTRIES = Counter(
+    "hypereyes_search_eval_cache_entries_total",
+    "Entries searched in an evaluation's own cache (`cache` of the request), by mode.",
+    ["mode"],
+)
 SINGLEFLIGHT_SHARED = Counter(
     "hypereyes_search_singleflight_shared_total",
     "Misses answered by another caller's identical upstream call instead of their own.",

@@ -23,7 +23,7 @@ from hypereyes_search.api import (
     TextEntry,
 )
 from hypereyes_search.backends import Backend, BackendError, ImageQuery
-from hypereyes_search.cache import CachedResult, Kind, SearchCache, normalize_query
+from hypereyes_search.cache import CachedResult, CacheMode, Kind, SearchCache, normalize_query
 from hypereyes_search.settings import SearchSettings
 from hypereyes_search.singleflight import SingleFlight
 
@@ -80,6 +80,9 @@ class SearchService:
                 "entries", f"{len(request.entries)} entries; the limit is {limit} per request"
             )
         metrics.BATCH_ENTRIES.observe(len(request.entries))
+        mode = self._cache.mode_for(request.cache)
+        if request.cache is not None:
+            metrics.EVAL_CACHE_ENTRIES.labels(mode).inc(len(request.entries))
         prepared = await self._prepare(request)
         looked_up = time.monotonic()
         cached = await self._cache.get_many([p.key for p in prepared])
@@ -93,28 +96,33 @@ class SearchService:
             for p, c in zip(prepared, cached, strict=True)
         ]
         misses = [i for i, result in enumerate(results) if result is None]
-        answered = await asyncio.gather(*(self._miss(prepared[i], request.top_k) for i in misses))
+        answered = await asyncio.gather(
+            *(self._miss(prepared[i], request.top_k, mode) for i in misses)
+        )
         for i, result in zip(misses, answered, strict=True):
             results[i] = result
         return SearchResponse(results=[r for r in results if r is not None])
 
     async def _prepare(self, request: SearchRequest) -> list[_Prepared]:
         """Validate every entry (decoding images concurrently) before anything is searched."""
+        namespace = request.cache.namespace if request.cache else None
         prepared: list[_Prepared | None] = []
         for index, entry in enumerate(request.entries):
             prepared.append(
-                self._prepare_text(index, entry, request.top_k)
+                self._prepare_text(index, entry, request.top_k, namespace)
                 if isinstance(entry, TextEntry)
                 else None
             )
         images = [(i, e) for i, e in enumerate(request.entries) if isinstance(e, ImageEntry)]
         loaded = await asyncio.gather(*(self._load_image(i, e) for i, e in images))
         for (index, _), image in zip(images, loaded, strict=True):
-            key = self._cache.key("image", image.sha256, request.top_k)
+            key = self._cache.key("image", image.sha256, request.top_k, namespace)
             prepared[index] = _Prepared("image", key, image=image)
         return [p for p in prepared if p is not None]
 
-    def _prepare_text(self, index: int, entry: TextEntry, top_k: int) -> _Prepared:
+    def _prepare_text(
+        self, index: int, entry: TextEntry, top_k: int, namespace: str | None
+    ) -> _Prepared:
         text = normalize_query(entry.text)
         param = f"entries[{index}].text"
         if not text:
@@ -127,7 +135,7 @@ class SearchService:
                 f"the query has {len(text)} characters; "
                 f"the limit is {self._settings.SEARCH_MAX_QUERY_CHARS}",
             )
-        return _Prepared("text", self._cache.key("text", text, top_k), text=text)
+        return _Prepared("text", self._cache.key("text", text, top_k, namespace), text=text)
 
     async def _load_image(self, index: int, entry: ImageEntry) -> ImageQuery:
         max_bytes = self._settings.SEARCH_MAX_IMAGE_BYTES
@@ -169,12 +177,12 @@ class SearchService:
             items=cached.items, cached=True, backend=self._backend.name, latency_ms=lookup_ms
         )
 
-    async def _miss(self, entry: _Prepared, top_k: int) -> EntryResult:
+    async def _miss(self, entry: _Prepared, top_k: int, mode: CacheMode) -> EntryResult:
         started = time.monotonic()
         metrics.CACHE_MISSES.labels(entry.kind).inc()
         outcome = "ok"
         try:
-            if self._cache.mode == "replay":
+            if mode == "replay":
                 outcome = "cache_miss"
                 return self._result(
                     started,
@@ -185,7 +193,7 @@ class SearchService:
                     ),
                 )
             items, shared = await self._flights.run(
-                entry.key, entry.kind, lambda: self._fetch(entry, top_k)
+                entry.key, entry.kind, lambda: self._fetch(entry, top_k), keep=mode == "record"
             )
             if shared:
                 metrics.SINGLEFLIGHT_SHARED.labels(entry.kind).inc()

@@ -28,18 +28,23 @@ class SingleFlight:
         self._lock_ttl_ms = int(lock_ttl_s * 1000)
         self._flights: dict[str, asyncio.Task[tuple[list[SearchItem], bool]]] = {}
 
-    async def run(self, key: str, kind: Kind, fetch: Fetch) -> tuple[list[SearchItem], bool]:
-        """The items for `key`, and whether another caller's upstream call produced them."""
+    async def run(
+        self, key: str, kind: Kind, fetch: Fetch, *, keep: bool = False
+    ) -> tuple[list[SearchItem], bool]:
+        """The items for `key`, and whether another caller's upstream call produced them;
+        `keep` stores them with no TTL."""
         task = self._flights.get(key)
         if task is not None:
             items, _ = await asyncio.shield(task)
             return items, True
-        task = asyncio.create_task(self._lead(key, kind, fetch))
+        task = asyncio.create_task(self._lead(key, kind, fetch, keep))
         self._flights[key] = task
         task.add_done_callback(lambda _: self._flights.pop(key, None))
         return await asyncio.shield(task)
 
-    async def _lead(self, key: str, kind: Kind, fetch: Fetch) -> tuple[list[SearchItem], bool]:
+    async def _lead(
+        self, key: str, kind: Kind, fetch: Fetch, keep: bool
+    ) -> tuple[list[SearchItem], bool]:
         deadline = time.monotonic() + self._lock_ttl_ms / 1000
         while True:
             got = await self._cache.get_or_lock(key, self._lock_ttl_ms)
@@ -57,7 +62,7 @@ class SingleFlight:
                 await self._unlock_quietly(key, got)
                 raise
             try:
-                await self._cache.put_and_unlock(key, kind, items, got)
+                await self._cache.put_and_unlock(key, kind, items, got, keep=keep)
             except Exception:  # the result stands; only its caching failed
                 log.warning("could not cache a %s result", kind, exc_info=True)
                 await self._unlock_quietly(key, got)

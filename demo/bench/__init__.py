@@ -1,0 +1,1 @@
+"""The demo benchmark: demo-corpus mosaics and pictures with gold answers (`build`)."""

@@ -1,0 +1,238 @@
+"""Benchmarks: our JSONL schema, and the layouts public benchmarks ship, as `Item`s.
+
+Our schema, one JSON object a line:
+
+    {"id": "q1", "question": "Who are these two people?", "images": ["two_people.jpg"],
+     "answers": [["Eileen Collins", "Grace Hopper"]], "category": "multi-entity"}
+
+`images` are paths (relative to the benchmark's folder) or http(s) URLs; `answers` are the
+accepted answers, any one of which is right; an answer that is a list names several
+entities, all of which must be in the response. The loaders of the public layouts
+(`alternative_gt_answers` abbreviated `alternatives`):
+
+| format | question | images | answers | id | category |
+|---|---|---|---|---|---|
+| `mmsearch` | `query` | `query_image` | `gt_answer`, `alternatives` | `sample_id` | `area` |
+| `browsecomp-vl` | `question` | `image_path` | `answers` | `id` | `level` |
+| `simplevqa` (LiveVQA too) | `prompt` | `file_path` | `answers` | `id` | `category` |
+| `parquet` | `question` | `images` (paths, or `{bytes, path}`) | `answer` | `id` | `category` |
+
+A row that can't be read is a `Problem` with its line (row) number, and is skipped.
+"""
+
+import json
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import pyarrow.parquet as pq
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
+
+Format = Literal["hypereyes", "mmsearch", "browsecomp-vl", "simplevqa", "parquet"]
+FORMATS: tuple[Format, ...] = ("hypereyes", "mmsearch", "browsecomp-vl", "simplevqa", "parquet")
+
+Text = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1)]
+Answer = Text | Annotated[list[Text], Field(min_length=1)]
+"""One accepted answer: a string, or the entities all of which it must name."""
+
+
+class Item(BaseModel):
+    """One question of a benchmark, in our schema."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: Text
+    question: Text
+    images: list[Text | bytes] = Field(default_factory=list)
+    """Paths (relative to the benchmark's folder), http(s) URLs, or the bytes themselves."""
+    answers: Annotated[list[Answer], Field(min_length=1)]
+    category: Text | None = None
+
+
+@dataclass(frozen=True)
+class Problem:
+    line: int
+    message: str
+
+    def __str__(self) -> str:
+        return f"line {self.line}: {self.message}"
+
+
+@dataclass
+class Bench:
+    name: str
+    root: Path
+    """Where relative image paths start."""
+    items: list[Item] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+
+
+Row = dict[str, Any]
+
+
+def load(path: Path, format: Format | None = None, *, images_root: Path | None = None) -> Bench:
+    """The benchmark at `path` (JSONL, a JSON array, or Parquet), its format detected from
+    the first row unless given. Unreadable rows are `problems`, never an exception; a
+    missing file is a `FileNotFoundError`."""
+    bench = Bench(path.stem, images_root or path.parent)
+    if format == "parquet" or (format is None and path.suffix == ".parquet"):
+        format, rows = "parquet", _parquet_rows(path)
+    else:
+        rows = _json_rows(path, bench.problems)
+    seen: set[str] = set()
+    for line, row in rows:
+        format = format or _detect(row)
+        try:
+            item = Item.model_validate(_CONVERTERS[format](row, line))
+        except (ValidationError, ValueError, TypeError) as exc:
+            bench.problems.append(Problem(line, _explain(exc)))
+            continue
+        if item.id in seen:
+            bench.problems.append(Problem(line, f"the id {item.id!r} is already taken"))
+            continue
+        seen.add(item.id)
+        bench.items.append(item)
+    return bench
+
+
+def _json_rows(path: Path, problems: list[Problem]) -> Iterator[tuple[int, Row]]:
+    text = path.read_text(encoding="utf-8")
+    if text.lstrip().startswith("["):
+        try:
+            rows = json.loads(text)
+        except json.JSONDecodeError as exc:
+            problems.append(Problem(exc.lineno, f"not valid JSON: {exc.msg}"))
+            return
+        yield from _objects(enumerate(rows, start=1), problems)
+        return
+    parsed: list[tuple[int, Any]] = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            parsed.append((number, json.loads(line)))
+        except json.JSONDecodeError as exc:
+            problems.append(Problem(number, f"not valid JSON: {exc.msg}"))
+    yield from _objects(parsed, problems)
+
+
+def _objects(
+    rows: "Iterator[tuple[int, Any]] | list[tuple[int, Any]]", problems: list[Problem]
+) -> Iterator[tuple[int, Row]]:
+    for number, row in rows:
+        if isinstance(row, dict):
+            yield number, row
+        else:
+            problems.append(Problem(number, f"a row is a JSON object, not {type(row).__name__}"))
+
+
+def _parquet_rows(path: Path) -> Iterator[tuple[int, Row]]:
+    yield from enumerate(pq.read_table(path).to_pylist(), start=1)
+
+
+def _detect(row: Row) -> Format:
+    if "query" in row and "gt_answer" in row:
+        return "mmsearch"
+    if "prompt" in row and "file_path" in row:
+        return "simplevqa"
+    if "image_path" in row:
+        return "browsecomp-vl"
+    return "hypereyes"
+
+
+def _explain(exc: Exception) -> str:
+    if not isinstance(exc, ValidationError):
+        return str(exc)
+    first = exc.errors()[0]
+    where = ".".join(str(part) for part in first["loc"]) or "the row"
+    more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+    return f"{where}: {first['msg']}{more}"
+
+
+def _need(row: Row, key: str) -> Any:
+    if row.get(key) in (None, "", []):
+        raise ValueError(f"{key}: missing")
+    return row[key]
+
+
+def _list(value: Any) -> list[Any]:
+    if value in (None, ""):
+        return []
+    return value if isinstance(value, list) else [value]
+
+
+def _id(row: Row, key: str, line: int) -> str:
+    value = row.get(key)
+    return str(value) if value not in (None, "") else str(line)
+
+
+def _ours(row: Row, line: int) -> Row:
+    return {**row, "id": _id(row, "id", line)}
+
+
+def _mmsearch(row: Row, line: int) -> Row:
+    answers = [_need(row, "gt_answer"), *_list(row.get("alternative_gt_answers"))]
+    return {
+        "id": _id(row, "sample_id", line),
+        "question": _need(row, "query"),
+        "images": _list(row.get("query_image")),
+        "answers": answers,
+        "category": _category(row.get("area")),
+    }
+
+
+def _browsecomp_vl(row: Row, line: int) -> Row:
+    return {
+        "id": _id(row, "id", line),
+        "question": _need(row, "question"),
+        "images": _list(row.get("image_path")),
+        "answers": _list(_need(row, "answers")),
+        "category": _category(row.get("level")),
+    }
+
+
+def _simplevqa(row: Row, line: int) -> Row:
+    return {
+        "id": _id(row, "id", line),
+        "question": _need(row, "prompt"),
+        "images": _list(row.get("file_path")),
+        "answers": _list(_need(row, "answers")),
+        "category": _category(row.get("category")),
+    }
+
+
+def _parquet(row: Row, line: int) -> Row:
+    return {
+        "id": _id(row, "id", line),
+        "question": _need(row, "question"),
+        "images": [_parquet_image(image) for image in _list(row.get("images"))],
+        "answers": _list(_need(row, "answer")),
+        "category": _category(row.get("category")),
+    }
+
+
+def _parquet_image(image: Any) -> str | bytes:
+    """Hugging Face's image struct `{bytes, path}` (the bytes when present), or a path."""
+    if isinstance(image, dict):
+        if image.get("bytes"):
+            return bytes(image["bytes"])
+        if image.get("path"):
+            return str(image["path"])
+        raise ValueError("images: an image has neither bytes nor a path")
+    if isinstance(image, str | bytes):
+        return image
+    raise ValueError(f"images: an image is a path or {{bytes, path}}, not {type(image).__name__}")
+
+
+def _category(value: Any) -> str | None:
+    return None if value in (None, "") else str(value)
+
+
+_CONVERTERS: dict[Format, Callable[[Row, int], Row]] = {
+    "hypereyes": _ours,
+    "mmsearch": _mmsearch,
+    "browsecomp-vl": _browsecomp_vl,
+    "simplevqa": _simplevqa,
+    "parquet": _parquet,
+}
