@@ -24,6 +24,16 @@ def start_fake_serpapi(port: int | None = None, latency_ms: float = 0) -> tuple[
     return proc, url
 
 
+def start_fake_judge() -> tuple[Process, str]:
+    """The fake LLM judge (`tests/fakes/judge.py`); its OpenAI base URL is `…/v1`."""
+    port = free_port()
+    argv = [sys.executable, str(ROOT / "tests/fakes/judge.py"), "--port", str(port)]
+    proc = Process("fake-judge", argv, cwd=ROOT)
+    url = f"http://127.0.0.1:{port}"
+    proc.wait_healthy(f"{url}/healthz")
+    return proc, url
+
+
 def start_service(
     name: str, module: str, ready: str, env: dict[str, str], port: int | None = None
 ) -> tuple[Process, str]:

@@ -102,9 +102,11 @@ class Appender:
 
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
-            with path.open("ab") as torn:  # end the torn line, so the next record stands
-                torn.write(b"\n")
+        if path.exists():
+            data = path.read_bytes()
+            if data and not data.endswith(b"\n"):  # a torn last line: dropped, never asked
+                with path.open("r+b") as torn:
+                    torn.truncate(data.rfind(b"\n") + 1)
         self._file = path.open("a", encoding="utf-8")
 
     def write(self, record: Record) -> None:
