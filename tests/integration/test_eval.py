@@ -96,7 +96,7 @@ def test_run_judge_report_on_a_slice_of_the_demo_benchmark(
     multi = [r for r in results.values() if r.category == "multi-entity"]
     assert len(multi) == 2 and all(r.correct for r in multi)  # every entity named
     shown = capsys.readouterr()
-    assert "asking 7 of 7 items" in shown.err and "multi-entity" in shown.out
+    assert "asking 7 items (of 7;" in shown.err and "multi-entity" in shown.out
 
     hx("judge", out, "--judge-url", f"{fake_judge}/v1", "--judge-model", "fake-judge")
     rejudged = {r.id: r for r in records.read(out)}
@@ -145,7 +145,7 @@ def test_an_interrupted_run_resumes_with_what_is_left(
     capsys.readouterr()
 
     results = asked(local, bench, out, "--concurrency", 4)
-    assert f"asking {12 - done} of 12 items" in capsys.readouterr().err
+    assert f"asking {12 - done} items (of 12;" in capsys.readouterr().err
     assert len(results) == 12 and all(r.status == "completed" for r in results)
     assert len(out.read_text().splitlines()) == 12  # nothing asked twice, no torn line
     with pytest.raises(SystemExit, match="other options"):

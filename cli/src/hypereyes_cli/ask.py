@@ -31,13 +31,16 @@ class AskError(Exception):
     """What went wrong, for the user."""
 
 
-def api_key(explicit: str | None) -> str:
+def api_key(explicit: str | None, *, flag: str = "--key") -> str:
     key = explicit or os.environ.get("HYPEREYES_API_KEY")
     if key:
         return key
     if DEV_KEY_FILE.exists():
         return DEV_KEY_FILE.read_text().strip()
-    raise AskError("no API key: pass --key, set HYPEREYES_API_KEY, or run `hypereyes up` here")
+    raise AskError(
+        f"no API key: pass {flag}, set HYPEREYES_API_KEY, or run where `hypereyes up` ran "
+        f"(its key is {DEV_KEY_FILE})"
+    )
 
 
 def ask(

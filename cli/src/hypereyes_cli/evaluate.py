@@ -21,25 +21,24 @@ from hypereyes_eval.bench import FORMATS, load
 from hypereyes_eval.judges import Judge
 from hypereyes_eval.judges.llm import LLMJudge
 from hypereyes_eval.judges.match import MatchJudge
-from hypereyes_eval.records import Record
 from hypereyes_eval.report import markdown, print_report
 from hypereyes_eval.runner import (
     BudgetName,
     Evaluation,
-    Tally,
     Target,
     ask_options,
     rejudge,
 )
 from hypereyes_search.api import CacheControl
 
-console = Console(stderr=True)
+WIDTH = 120
+"""Of output that is not a terminal (a file, a pipe), where rich would wrap at 80."""
+console = Console(stderr=True, width=None if sys.stderr.isatty() else WIDTH)
 """Progress and messages; the tables go to stdout (`_tables`)."""
 
 
 def _tables() -> Console:
-    """Stdout, as wide as the tables need when it is not a terminal (a file, a pipe)."""
-    return Console() if sys.stdout.isatty() else Console(width=160)
+    return Console(width=None if sys.stdout.isatty() else WIDTH)
 
 
 class EvalError(Exception):
@@ -159,25 +158,26 @@ async def _run(args: argparse.Namespace) -> None:
         timeout_s=args.timeout,
         cache=cache,
     )
-    target = Target(args.base_url, api_key(args.api_key), args.concurrency, args.timeout)
+    key = api_key(args.api_key, flag="--api-key")
+    target = Target(args.base_url, key, args.concurrency, args.timeout)
     judge = _make_judge(args)
-    with _progress() as progress:
-        task = progress.add_task("asking", total=None, stats="")
-
-        def shown(record: Record, tally: Tally) -> None:
-            progress.update(task, advance=1, stats=tally.line())
-
-        evaluation = Evaluation(bench, target, options, judge, args.out, on_record=shown)
-        pending = evaluation.pending()
-        turns, calls = options.max_turns, options.max_tool_calls
-        console.print(
-            f"{bench.name}: asking {len(pending)} of {len(bench.items)} items at {args.base_url}"
-            f" ({len(bench.items) - len(pending)} already in {args.out}), {args.concurrency} at "
-            f"once; budget {args.budget} ({calls} tool calls, {turns} turns); judge {judge.name}"
-        )
-        progress.update(task, total=len(pending))
-        await evaluation.run(pending)
-        await _close(judge)
+    evaluation = Evaluation(bench, target, options, judge, args.out)
+    pending = evaluation.pending()
+    console.print(
+        f"{bench.name}: asking {len(pending)} items (of {len(bench.items)}; "
+        f"{len(bench.items) - len(pending)} already in {args.out}) at {args.base_url}, "
+        f"{args.concurrency} at once\nbudget {args.budget}: max_tool_calls "
+        f"{options.max_tool_calls}, max_turns {options.max_turns} · temperature "
+        f"{options.temperature:g} · judge {judge.name}"
+    )
+    if pending:
+        with _progress() as progress:
+            task = progress.add_task("asking", total=len(pending), stats="")
+            evaluation.on_record = lambda _, tally: progress.update(
+                task, advance=1, stats=tally.line()
+            )
+            await evaluation.run(pending)
+    await _close(judge)
     print_report(records.read(args.out), _tables())
     console.print(f"results: {args.out} · tables and plots: hypereyes eval report {args.out}")
 

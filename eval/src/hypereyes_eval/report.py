@@ -5,6 +5,7 @@ The same rows go to the terminal (rich), to markdown and to the HTML page (`html
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
+from rich import box
 from rich.console import Console
 from rich.table import Table
 
@@ -65,10 +66,14 @@ def describe(results: Sequence[Record]) -> str:
     cache = options.get("search_cache")
     replay = f" · search cache {cache['mode']} ({cache['namespace']})" if cache else ""
     return (
-        f"{first.bench}: {len(results)} items · budget {preset} ({calls} tool calls, "
-        f"{turns} turns) · temperature {options.get('temperature')} · judge "
+        f"{first.bench}: {len(results)} items · budget {preset} ({_calls(calls)}, "
+        f"{turns} turns) · temperature {options.get('temperature', 0):g} · judge "
         f"{', '.join(judges) or 'none'}{replay}"
     )
+
+
+def _calls(n: object) -> str:
+    return f"{n} tool call" if n == 1 else f"{n} tool calls"
 
 
 @dataclass(frozen=True)
@@ -110,7 +115,7 @@ def print_report(
     other: Sequence[Record] | None = None,
 ) -> None:
     console.print(describe(results))
-    table = Table(*COLUMNS)
+    table = _terminal(COLUMNS, text=("", "not completed"))
     for summary in by_category(results):
         table.add_row(*row(summary))
     console.print(table)
@@ -118,18 +123,26 @@ def print_report(
         return
     comparison = compare(results, other)
     console.print(f"compared with {describe(other)}")
-    side = Table("", "this run", "other", "other − this")
+    side = _terminal(("", "this run", "other", "other − this"), text=("",))
     for metric in comparison.metrics:
         side.add_row(*metric)
     console.print(side)
     _print_flips(comparison.flips, console)
 
 
+def _terminal(columns: Sequence[str], *, text: Sequence[str] | None = None) -> Table:
+    """A table whose columns are right-aligned numbers, but those in `text` (default: all)."""
+    table = Table(box=box.SIMPLE_HEAD)
+    for name in columns:
+        table.add_column(name, justify="left" if text is None or name in text else "right")
+    return table
+
+
 def _print_flips(flipped: list[Flip], console: Console) -> None:
     if not flipped:
         console.print("no item flipped")
         return
-    table = Table("item", "now", "question", "this run answered", "other answered")
+    table = _terminal(("item", "now", "question", "this run answered", "other answered"))
     for flip in flipped:
         now = "right" if flip.now_correct else "wrong"
         table.add_row(flip.id, now, flip.question, flip.before or "–", flip.after or "–")

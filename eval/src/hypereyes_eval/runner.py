@@ -113,16 +113,15 @@ class Evaluation:
         options: AskOptions,
         judge: Judge,
         out: Path,
-        *,
-        on_record: Callable[[Record, Tally], None] | None = None,
     ) -> None:
         self.bench = bench
         self.target = target
         self.options = options
         self.judge = judge
         self.out = out
-        self._on_record = on_record
         self.tally = Tally()
+        self.on_record: Callable[[Record, Tally], None] | None = None
+        """Told of each record as it is written (a progress bar)."""
 
     def pending(self) -> list[Item]:
         """The items still to ask; refuses a results file asked with other options."""
@@ -164,8 +163,8 @@ class Evaluation:
             record.judgement = await judge_record(self.judge, record)
             appender.write(record)
             self.tally.add(record)
-            if self._on_record is not None:
-                self._on_record(record, self.tally)
+            if self.on_record is not None:
+                self.on_record(record, self.tally)
 
     async def _ask(self, http: httpx.AsyncClient, item: Item) -> Record:
         record = Record(
