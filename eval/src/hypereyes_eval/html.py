@@ -5,6 +5,7 @@ per category (each run side by side with `--compare`)."""
 import base64
 import html
 import io
+from collections import Counter
 from collections.abc import Sequence
 
 import matplotlib
@@ -37,17 +38,32 @@ def _png(figure: Figure) -> str:
 
 
 def _accuracy_vs_tokens(runs: Sequence[tuple[str, Sequence[Record]]]) -> str:
-    """Each item: its tokens, and whether it was right (jittered so points don't hide)."""
+    """Each item at its tokens, right (100) or wrong (0), jittered so points don't hide;
+    the line is the accuracy of each fifth of the items, fewest tokens first."""
     figure, axes = plt.subplots(figsize=(5, 3.4))
     for offset, (label, results) in enumerate(runs):
-        ran = [r for r in results if r.usage is not None]
-        xs = [r.usage.total_tokens / 1000 for r in ran if r.usage]
-        ys = [
-            float(r.correct) + 0.04 * ((i * 7919) % 11 - 5) / 5 + 0.02 * offset
-            for i, r in enumerate(ran)
-        ]
-        axes.scatter(xs, ys, s=18, alpha=0.6, label=label)
-    axes.set_yticks([0, 1], ["wrong", "right"])
+        ran = sorted(
+            ((r.usage.total_tokens / 1000, r.correct) for r in results if r.usage),
+            key=lambda point: point[0],
+        )
+        jitter = [4 * ((i * 7919) % 11 - 5) / 5 + 2 * offset for i in range(len(ran))]
+        points = axes.scatter(
+            [x for x, _ in ran],
+            [100 * right + j for (_, right), j in zip(ran, jitter, strict=True)],
+            s=16,
+            alpha=0.45,
+            label=label,
+        )
+        bins = [ran[i * len(ran) // 5 : (i + 1) * len(ran) // 5] for i in range(5)]
+        bins = [b for b in bins if b]
+        axes.plot(
+            [sum(x for x, _ in b) / len(b) for b in bins],
+            [100 * sum(right for _, right in b) / len(b) for b in bins],
+            marker="o",
+            color=points.get_facecolor()[0],
+        )
+    axes.set_ylim(-10, 110)
+    axes.set_ylabel("accuracy (%)")
     axes.set_xlabel("tokens per item (thousands)")
     axes.set_title("Accuracy against tokens")
     if len(runs) > 1:
@@ -56,10 +72,16 @@ def _accuracy_vs_tokens(runs: Sequence[tuple[str, Sequence[Record]]]) -> str:
 
 
 def _tool_rounds(runs: Sequence[tuple[str, Sequence[Record]]]) -> str:
+    """How many items took each number of tool-call rounds (t_c), runs side by side."""
     figure, axes = plt.subplots(figsize=(5, 3.4))
-    rounds = [[r.tool_rounds or 0 for r in results if r.usage] for _, results in runs]
-    top = max((max(x) for x in rounds if x), default=0)
-    axes.hist(rounds, bins=range(top + 2), align="left", label=[label for label, _ in runs])
+    counts = [Counter(r.tool_rounds or 0 for r in results if r.usage) for _, results in runs]
+    top = max((max(c) for c in counts if c), default=0)
+    width = 0.8 / len(runs)
+    for i, ((label, _), count) in enumerate(zip(runs, counts, strict=True)):
+        rounds = range(top + 1)
+        offset = (i - (len(runs) - 1) / 2) * width
+        axes.bar([t + offset for t in rounds], [count[t] for t in rounds], width, label=label)
+    axes.set_xticks(range(top + 1))
     axes.set_xlabel("tool-call rounds per item (t_c)")
     axes.set_ylabel("items")
     axes.set_title("Tool-call rounds")
