@@ -21,7 +21,7 @@ A row that can't be read is a `Problem` with its line (row) number, and is skipp
 """
 
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -84,7 +84,7 @@ def load(path: Path, format: Format | None = None, *, images_root: Path | None =
     for line, row in rows:
         format = format or _detect(row)
         try:
-            item = Item.model_validate(_CONVERTERS[format](row, line))
+            item = Item.model_validate(_convert(format, row, line))
         except (ValidationError, ValueError, TypeError) as exc:
             bench.problems.append(Problem(line, _explain(exc)))
             continue
@@ -150,10 +150,49 @@ def _explain(exc: Exception) -> str:
     return f"{where}: {first['msg']}{more}"
 
 
-def _need(row: Row, key: str) -> Any:
-    if row.get(key) in (None, "", []):
-        raise ValueError(f"{key}: missing")
-    return row[key]
+@dataclass(frozen=True)
+class _Layout:
+    """Where a public layout keeps each field of ours."""
+
+    question: str
+    images: str
+    answers: tuple[str, ...]
+    """The keys whose values, in order, are the accepted answers (the first required)."""
+    id: str = "id"
+    category: str = "category"
+
+
+_LAYOUTS: dict[Format, _Layout] = {
+    "mmsearch": _Layout(
+        "query",
+        "query_image",
+        ("gt_answer", "alternative_gt_answers"),
+        id="sample_id",
+        category="area",
+    ),
+    "browsecomp-vl": _Layout("question", "image_path", ("answers",), category="level"),
+    "simplevqa": _Layout("prompt", "file_path", ("answers",)),
+    "parquet": _Layout("question", "images", ("answer",)),
+}
+
+
+def _convert(format: Format, row: Row, line: int) -> Row:
+    """A row in our schema: ours as it is (so unknown keys are refused), the others mapped."""
+    if format == "hypereyes":
+        return {**row, "id": _id(row, "id", line)}
+    layout = _LAYOUTS[format]
+    first = layout.answers[0]
+    if not _list(row.get(first)):
+        raise ValueError(f"{first}: missing")
+    if row.get(layout.question) in (None, ""):
+        raise ValueError(f"{layout.question}: missing")
+    return {
+        "id": _id(row, layout.id, line),
+        "question": row[layout.question],
+        "images": [_image(image) for image in _list(row.get(layout.images))],
+        "answers": [answer for key in layout.answers for answer in _list(row.get(key))],
+        "category": _category(row.get(layout.category)),
+    }
 
 
 def _list(value: Any) -> list[Any]:
@@ -167,53 +206,8 @@ def _id(row: Row, key: str, line: int) -> str:
     return str(value) if value not in (None, "") else str(line)
 
 
-def _ours(row: Row, line: int) -> Row:
-    return {**row, "id": _id(row, "id", line)}
-
-
-def _mmsearch(row: Row, line: int) -> Row:
-    answers = [_need(row, "gt_answer"), *_list(row.get("alternative_gt_answers"))]
-    return {
-        "id": _id(row, "sample_id", line),
-        "question": _need(row, "query"),
-        "images": _list(row.get("query_image")),
-        "answers": answers,
-        "category": _category(row.get("area")),
-    }
-
-
-def _browsecomp_vl(row: Row, line: int) -> Row:
-    return {
-        "id": _id(row, "id", line),
-        "question": _need(row, "question"),
-        "images": _list(row.get("image_path")),
-        "answers": _list(_need(row, "answers")),
-        "category": _category(row.get("level")),
-    }
-
-
-def _simplevqa(row: Row, line: int) -> Row:
-    return {
-        "id": _id(row, "id", line),
-        "question": _need(row, "prompt"),
-        "images": _list(row.get("file_path")),
-        "answers": _list(_need(row, "answers")),
-        "category": _category(row.get("category")),
-    }
-
-
-def _parquet(row: Row, line: int) -> Row:
-    return {
-        "id": _id(row, "id", line),
-        "question": _need(row, "question"),
-        "images": [_parquet_image(image) for image in _list(row.get("images"))],
-        "answers": _list(_need(row, "answer")),
-        "category": _category(row.get("category")),
-    }
-
-
-def _parquet_image(image: Any) -> str | bytes:
-    """Hugging Face's image struct `{bytes, path}` (the bytes when present), or a path."""
+def _image(image: Any) -> str | bytes:
+    """A path or URL; or Hugging Face's image struct `{bytes, path}` (the bytes first)."""
     if isinstance(image, dict):
         if image.get("bytes"):
             return bytes(image["bytes"])
@@ -227,12 +221,3 @@ def _parquet_image(image: Any) -> str | bytes:
 
 def _category(value: Any) -> str | None:
     return None if value in (None, "") else str(value)
-
-
-_CONVERTERS: dict[Format, Callable[[Row, int], Row]] = {
-    "hypereyes": _ours,
-    "mmsearch": _mmsearch,
-    "browsecomp-vl": _browsecomp_vl,
-    "simplevqa": _simplevqa,
-    "parquet": _parquet,
-}

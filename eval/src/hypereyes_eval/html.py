@@ -13,6 +13,7 @@ import matplotlib
 matplotlib.use("Agg")  # no display: render to files only
 
 import matplotlib.pyplot as plt
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from hypereyes_eval.records import Record
@@ -35,6 +36,18 @@ def _png(figure: Figure) -> str:
     figure.savefig(out, format="png", dpi=110, bbox_inches="tight")
     plt.close(figure)
     return base64.b64encode(out.getvalue()).decode()
+
+
+def _label(
+    axes: Axes, title: str, x: str, y: str | None, runs: Sequence[tuple[str, object]]
+) -> None:
+    """Title and axes; a legend when there is more than one run to tell apart."""
+    axes.set_title(title)
+    axes.set_xlabel(x)
+    if y is not None:
+        axes.set_ylabel(y)
+    if len(runs) > 1:
+        axes.legend()
 
 
 def _accuracy_vs_tokens(runs: Sequence[tuple[str, Sequence[Record]]]) -> str:
@@ -63,11 +76,7 @@ def _accuracy_vs_tokens(runs: Sequence[tuple[str, Sequence[Record]]]) -> str:
             color=points.get_facecolor()[0],
         )
     axes.set_ylim(-10, 110)
-    axes.set_ylabel("accuracy (%)")
-    axes.set_xlabel("tokens per item (thousands)")
-    axes.set_title("Accuracy against tokens")
-    if len(runs) > 1:
-        axes.legend()
+    _label(axes, "Accuracy against tokens", "tokens per item (thousands)", "accuracy (%)", runs)
     return _png(figure)
 
 
@@ -82,11 +91,7 @@ def _tool_rounds(runs: Sequence[tuple[str, Sequence[Record]]]) -> str:
         offset = (i - (len(runs) - 1) / 2) * width
         axes.bar([t + offset for t in rounds], [count[t] for t in rounds], width, label=label)
     axes.set_xticks(range(top + 1))
-    axes.set_xlabel("tool-call rounds per item (t_c)")
-    axes.set_ylabel("items")
-    axes.set_title("Tool-call rounds")
-    if len(runs) > 1:
-        axes.legend()
+    _label(axes, "Tool-call rounds", "tool-call rounds per item (t_c)", "items", runs)
     return _png(figure)
 
 
@@ -105,11 +110,8 @@ def _categories(runs: Sequence[tuple[str, Sequence[Record]]]) -> str | None:
             label=label,
         )
     axes.set_yticks([n + height * (len(runs) - 1) / 2 for n in range(len(names))], names)
-    axes.set_xlabel("accuracy (%)")
     axes.set_xlim(0, 100)
-    axes.set_title("Accuracy per category")
-    if len(runs) > 1:
-        axes.legend()
+    _label(axes, "Accuracy per category", "accuracy (%)", None, runs)
     return _png(figure)
 
 
