@@ -127,14 +127,12 @@ async def test_the_heuristic_searches_every_mosaic_cell_then_reads_then_answers(
         "Grace Hopper two people flew Space Shuttle",
     ]
 
+    collins = "Collins was a test pilot. Collins flew four Space Shuttle missions."
+    hopper = "Hopper was a computer pioneer. She never flew a Shuttle."
+    pages = [Item("Eileen Collins", collins, 0.9), Item("Grace Hopper", hopper, 0.9)]
+    queries = read.arguments["input"]
     results = obs.text_results(
-        obs.HYPEREYES,
-        [
-            (
-                "q1",
-                [Item("Eileen Collins", "Collins flew four Space Shuttle missions. More.", 0.9)],
-            ),
-        ],
+        obs.HYPEREYES, [(q, [page]) for q, page in zip(queries, pages, strict=True)]
     )
     messages += [
         {"role": "assistant", "content": second.choices[0].message.content},
@@ -148,7 +146,11 @@ async def test_the_heuristic_searches_every_mosaic_cell_then_reads_then_answers(
     )
     answer = parse_turn(third.choices[0].message.content or "")
     assert answer.kind == "answer"
-    assert answer.answer == "Collins flew four Space Shuttle missions"
+    # Every entity, by the image search's title, with its sentence closest to the question.
+    assert answer.answer == (
+        "Eileen Collins: Collins flew four Space Shuttle missions; "
+        "Grace Hopper: She never flew a Shuttle"
+    )
 
 
 async def test_a_single_photo_is_searched_whole(start_sim: SimFactory) -> None:
