@@ -152,6 +152,19 @@ def test_an_interrupted_run_resumes_with_what_is_left(
         asked(local, bench, out, "--budget", "training")
 
 
+def test_a_refused_key_or_a_wrong_url_stops_the_evaluation_with_nothing_recorded(
+    local: Stack, tmp_path: Path
+) -> None:
+    bench = demo_slice(tmp_path / "slice.jsonl", 1)
+    out = tmp_path / "results.jsonl"
+    argv = ["run", bench, "--images-root", DEMO_BENCH, "--out", out]
+    with pytest.raises(SystemExit, match=r"refused the API key \(HTTP 401"):
+        hx(*argv, "--base-url", local.gateway, "--api-key", "hx-not-a-key")
+    with pytest.raises(SystemExit, match="can't be reached"):
+        hx(*argv, "--base-url", "http://127.0.0.1:9", "--api-key", local.keys[0])
+    assert records.read(out) == []
+
+
 @pytest.fixture(scope="module")
 def upstream() -> Iterator[tuple[Stack, str]]:
     """The stack on the serpapi backend, pointed at the fake SerpAPI (which counts calls)."""

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import get_args
 
+from pydantic import ValidationError
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -25,6 +26,7 @@ from hypereyes_eval.report import markdown, print_report
 from hypereyes_eval.runner import (
     BudgetName,
     Evaluation,
+    EvaluationError,
     Target,
     ask_options,
     rejudge,
@@ -55,7 +57,7 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     run.add_argument("--out", type=Path, required=True, help="results JSONL (resumed if there)")
     run.add_argument("--base-url", default=os.environ.get("HYPEREYES_URL", "http://127.0.0.1:8080"))
     run.add_argument("--api-key", help="default: HYPEREYES_API_KEY, or `hypereyes up`'s key")
-    run.add_argument("--concurrency", type=int, default=8, help="items asked at once")
+    run.add_argument("--concurrency", type=_positive, default=8, help="items asked at once")
     run.add_argument(
         "--budget",
         choices=list(get_args(BudgetName)),
@@ -68,7 +70,7 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     run.add_argument("--temperature", type=float, default=0.0)
     run.add_argument("--seed", type=int)
     run.add_argument("--timeout", type=float, default=600.0, help="seconds per item")
-    run.add_argument("--limit", type=int, help="only the first N items")
+    run.add_argument("--limit", type=_positive, help="only the first N items")
     cache = run.add_mutually_exclusive_group()
     cache.add_argument("--record", action="store_true", help="keep every search for --replay")
     cache.add_argument(
@@ -79,12 +81,22 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     judge = verbs.add_parser("judge", help="judge a results file again, in place")
     judge.add_argument("results", type=Path)
     _judge_arguments(judge)
-    judge.add_argument("--concurrency", type=int, default=8, help="items judged at once")
+    judge.add_argument("--concurrency", type=_positive, default=8, help="items judged at once")
     report = verbs.add_parser("report", help="tables and plots of a results file")
     report.add_argument("results", type=Path)
     report.add_argument("--compare", type=Path, help="another results file, side by side")
     report.add_argument("--markdown", type=Path, help="default: RESULTS with .md")
     report.add_argument("--html", type=Path, help="default: RESULTS with .html")
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not at least 1")
+    return value
 
 
 def _judge_arguments(parser: argparse.ArgumentParser) -> None:
@@ -107,7 +119,7 @@ def main(args: argparse.Namespace) -> None:
             asyncio.run(_judge(args))
         else:
             _report(args)
-    except (EvalError, AskError, records.ResultsError) as exc:
+    except (EvalError, EvaluationError, AskError, records.ResultsError) as exc:
         raise SystemExit(f"hypereyes eval {args.verb}: {exc}") from None
     except KeyboardInterrupt:
         raise SystemExit(
@@ -146,18 +158,23 @@ async def _run(args: argparse.Namespace) -> None:
     if args.limit is not None:
         bench.items = bench.items[: args.limit]
     cache = None
-    if args.record or args.replay:
-        namespace = args.namespace or f"eval-{bench.name}"
-        cache = CacheControl(mode="record" if args.record else "replay", namespace=namespace)
-    options = ask_options(
-        args.budget,
-        max_turns=args.max_turns,
-        max_tool_calls=args.max_tool_calls,
-        temperature=args.temperature,
-        seed=args.seed,
-        timeout_s=args.timeout,
-        cache=cache,
-    )
+    try:
+        if args.record or args.replay:
+            namespace = args.namespace or f"eval-{bench.name}"
+            cache = CacheControl(mode="record" if args.record else "replay", namespace=namespace)
+        options = ask_options(
+            args.budget,
+            max_turns=args.max_turns,
+            max_tool_calls=args.max_tool_calls,
+            temperature=args.temperature,
+            seed=args.seed,
+            timeout_s=args.timeout,
+            cache=cache,
+        )
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first["loc"])
+        raise EvalError(f"{where}: {first['msg']} (input: {first['input']!r})") from None
     key = api_key(args.api_key, flag="--api-key")
     target = Target(args.base_url, key, args.concurrency, args.timeout)
     judge = _make_judge(args)

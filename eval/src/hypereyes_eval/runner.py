@@ -35,6 +35,11 @@ HTTP_GRACE_S = 30.0
 """Beyond the run's own timeout: the gateway's queue grace and the answer's way back."""
 
 
+class EvaluationError(Exception):
+    """What stops a whole evaluation, not one item: the gateway can't be reached at the
+    start, or it refuses the API key (every item would fail the same way)."""
+
+
 @dataclass(frozen=True)
 class Target:
     base_url: str
@@ -143,14 +148,17 @@ class Evaluation:
         limits = httpx.Limits(max_connections=self.target.concurrency)
         headers = {"Authorization": f"Bearer {self.target.api_key}"}
         try:
-            async with httpx.AsyncClient(
-                base_url=self.target.base_url, headers=headers, limits=limits
-            ) as http:
-                workers = [
-                    asyncio.create_task(self._work(http, queue, appender))
-                    for _ in range(min(self.target.concurrency, len(items)) or 1)
-                ]
-                await asyncio.gather(*workers)
+            async with (
+                httpx.AsyncClient(
+                    base_url=self.target.base_url, headers=headers, limits=limits
+                ) as http,
+                asyncio.TaskGroup() as workers,
+            ):
+                await _reachable(http, self.target.base_url)
+                for _ in range(min(self.target.concurrency, len(items))):
+                    workers.create_task(self._work(http, queue, appender))
+        except* EvaluationError as stopped:
+            raise stopped.exceptions[0] from None
         finally:
             appender.close()
 
@@ -203,6 +211,15 @@ class Evaluation:
             return _answered(record, response)
 
 
+async def _reachable(http: httpx.AsyncClient, url: str) -> None:
+    try:
+        response = await http.get("/healthz", timeout=10)
+    except httpx.TransportError as exc:
+        raise EvaluationError(f"the gateway at {url} can't be reached ({exc!r})") from None
+    if response.status_code != 200:
+        raise EvaluationError(f"the gateway at {url} is not healthy: {_message(response)}")
+
+
 def _image(root: Path, image: str | bytes) -> ImageInput:
     if isinstance(image, bytes):
         return ImageInput(data=base64.b64encode(image).decode())
@@ -231,6 +248,8 @@ def _failed(record: Record, kind: ErrorKind, message: str, status: int | None = 
 
 def _answered(record: Record, response: httpx.Response) -> Record:
     status = response.status_code
+    if status == 401:
+        raise EvaluationError(f"the gateway refused the API key ({_message(response)})")
     if status != 200:
         kind: ErrorKind = "server" if status >= 500 or status == 429 else "refused"
         if status == 504:
