@@ -289,3 +289,15 @@ async def test_the_llm_judge_parses_strictly_retries_and_keeps_every_reply(
     else:
         assert verdict.error is None and verdict.extracted_final_answer and verdict.reasoning
         assert verdict.confidence in (95, 80, 70)
+
+
+def test_an_unreachable_judge_model_leaves_the_results_as_they_were(tmp_path: Path) -> None:
+    out = tmp_path / "results.jsonl"
+    record = Record(
+        id="1", bench="b", question="Q?", answers=["a"], options={}, status="completed", answer="a"
+    )
+    out.write_text(record.model_dump_json() + "\n")
+    before = out.read_bytes()
+    with pytest.raises(SystemExit, match="the judge model failed: APIConnectionError"):
+        hx("judge", out, "--judge-url", "http://127.0.0.1:9/v1", "--judge-model", "judge")
+    assert out.read_bytes() == before

@@ -20,7 +20,7 @@ from pydantic import ValidationError
 
 from hypereyes_eval import records
 from hypereyes_eval.bench import Bench, Item
-from hypereyes_eval.judges import Judge
+from hypereyes_eval.judges import Judge, JudgeUnavailable
 from hypereyes_eval.records import ErrorKind, Judgement, Record
 from hypereyes_gateway.api import AskOptions, AskRequest, AskResponse, ImageInput
 from hypereyes_search.api import CacheControl
@@ -168,7 +168,10 @@ class Evaluation:
         while not queue.empty():
             item = queue.get_nowait()
             record = await self._ask(http, item)
-            record.judgement = await judge_record(self.judge, record)
+            try:
+                record.judgement = await judge_record(self.judge, record)
+            except JudgeUnavailable as exc:  # kept undecided: `hypereyes eval judge` later
+                record.judgement = Judgement(judge=self.judge.name, correct=None, error=str(exc))
             appender.write(record)
             self.tally.add(record)
             if self.on_record is not None:
@@ -289,7 +292,8 @@ async def rejudge(
     concurrency: int,
     on_record: Callable[[Record], None] | None = None,
 ) -> None:
-    """Judge every record again, in place, `concurrency` at once."""
+    """Judge every record again, in place, `concurrency` at once. A judge that can't be
+    asked stops it (`EvaluationError`): the caller leaves the file as it was."""
     gate = asyncio.Semaphore(concurrency)
 
     async def one(record: Record) -> None:
@@ -298,4 +302,9 @@ async def rejudge(
         if on_record is not None:
             on_record(record)
 
-    await asyncio.gather(*(one(r) for r in results))
+    try:
+        async with asyncio.TaskGroup() as group:
+            for record in results:
+                group.create_task(one(record))
+    except* JudgeUnavailable as failed:
+        raise EvaluationError(str(failed.exceptions[0])) from None

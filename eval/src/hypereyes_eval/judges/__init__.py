@@ -7,6 +7,11 @@ from hypereyes_eval.bench import Answer
 from hypereyes_eval.records import Judgement
 
 
+class JudgeUnavailable(Exception):
+    """The judge can't be asked (an LLM judge's model unreachable, say): not a verdict, so
+    nothing judged before is replaced."""
+
+
 class Judge(Protocol):
     name: str
 

@@ -1,7 +1,8 @@
 """The LLM judge: the paper's judge prompt to any OpenAI-compatible model, its JSON reply
 parsed strictly — `extracted_final_answer`, `reasoning`, `correct` ("yes"/"no"),
 `confidence` (0–100) — and asked again when it can't be (prose, a refusal, broken JSON).
-Every reply is kept in the judgement (`raw`)."""
+Every reply is kept in the judgement (`raw`). A judge model that can't be asked is an
+error (`JudgeUnavailable`), never a verdict."""
 
 import json
 import re
@@ -12,7 +13,7 @@ from pydantic import BaseModel, BeforeValidator, Field, ValidationError
 
 from hypereyes.protocol.prompts import judge_prompt
 from hypereyes_eval.bench import Answer
-from hypereyes_eval.judges import gold_text
+from hypereyes_eval.judges import JudgeUnavailable, gold_text
 from hypereyes_eval.records import Judgement
 
 _FENCE = re.compile(r"^```(?:json)?\s*(.*?)\s*```$", re.S)
@@ -71,9 +72,9 @@ class LLMJudge:
         for _ in range(self._attempts):
             try:
                 reply = await self._ask(prompt)
-            except openai.APIError as exc:
-                problem = f"the judge model failed: {type(exc).__name__}: {exc}"
-                continue
+            except openai.APIError as exc:  # after the SDK's own retries
+                why = f"the judge model failed: {type(exc).__name__}: {exc}"
+                raise JudgeUnavailable(why) from None
             raw.append(reply)
             try:
                 verdict = parse(reply)
