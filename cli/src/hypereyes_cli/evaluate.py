@@ -17,10 +17,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from hypereyes_cli.ask import AskError, api_key
-from hypereyes_eval import html, records
+from hypereyes_eval import records
 from hypereyes_eval.bench import FORMATS, load
 from hypereyes_eval.judges import Judge
-from hypereyes_eval.judges.llm import LLMJudge
 from hypereyes_eval.judges.match import MatchJudge
 from hypereyes_eval.report import markdown, print_report
 from hypereyes_eval.runner import (
@@ -133,6 +132,8 @@ def _make_judge(args: argparse.Namespace) -> Judge:
         return MatchJudge()
     if not args.judge_url or not args.judge_model:
         raise EvalError("--judge llm needs --judge-url and --judge-model")
+    from hypereyes_eval.judges.llm import LLMJudge  # here: the openai SDK is slow to import
+
     key = args.judge_key or os.environ.get("HYPEREYES_JUDGE_API_KEY")
     return LLMJudge(args.judge_url, args.judge_model, api_key=key)
 
@@ -194,7 +195,7 @@ async def _run(args: argparse.Namespace) -> None:
                 task, advance=1, stats=tally.line()
             )
             await evaluation.run(pending)
-    await _close(judge)
+    await judge.aclose()
     print_report(records.read(args.out), _tables())
     console.print(f"results: {args.out} · tables and plots: hypereyes eval report {args.out}")
 
@@ -212,17 +213,14 @@ async def _judge(args: argparse.Namespace) -> None:
             concurrency=args.concurrency,
             on_record=lambda _: progress.update(task, advance=1),
         )
-    await _close(judge)
+    await judge.aclose()
     records.rewrite(args.results, results)
     print_report(results, _tables())
 
 
-async def _close(judge: Judge) -> None:
-    if isinstance(judge, LLMJudge):
-        await judge.aclose()
-
-
 def _report(args: argparse.Namespace) -> None:
+    from hypereyes_eval import html  # here: matplotlib is slow to import
+
     results = records.read(args.results)
     if not results:
         raise EvalError(f"{args.results} has no results")

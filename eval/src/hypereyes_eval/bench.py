@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 
 Format = Literal["hypereyes", "mmsearch", "browsecomp-vl", "simplevqa", "parquet"]
@@ -128,6 +127,8 @@ def _objects(
 
 
 def _parquet_rows(path: Path) -> Iterator[tuple[int, Row]]:
+    import pyarrow.parquet as pq  # here: a second of import that only Parquet needs
+
     yield from enumerate(pq.read_table(path).to_pylist(), start=1)
 
 

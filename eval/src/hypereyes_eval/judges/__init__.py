@@ -17,6 +17,8 @@ class Judge(Protocol):
 
     async def judge(self, question: str, response: str, answers: list[Answer]) -> Judgement: ...
 
+    async def aclose(self) -> None: ...
+
 
 def gold_text(answers: list[Answer]) -> str:
     """The gold answers as one line: the first, then what else is accepted."""

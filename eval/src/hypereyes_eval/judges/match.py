@@ -52,3 +52,6 @@ class MatchJudge:
             correct=any(is_correct(response, answer) for answer in answers),
             f1=round(max(f1(response, gold) for gold in golds), 4),
         )
+
+    async def aclose(self) -> None:
+        return None
