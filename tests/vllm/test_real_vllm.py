@@ -27,7 +27,9 @@ from hypereyes_search.client import SearchClient
 from tests.procs import start_search_adapter
 from tests.stack import stack
 
-pytestmark = pytest.mark.vllm
+# The first test pays for the session fixture — verifying the environment, building the
+# checkpoint and vLLM's start (its own deadline: 240 s) — all within pytest's timeout.
+pytestmark = [pytest.mark.vllm, pytest.mark.timeout(600)]
 VLLM = Path(__file__).parent
 MODEL = "tiny-qwen3-vl"
 BLOCK_SIZE = 32
