@@ -54,7 +54,7 @@ FAST = Profile(
     expected_run_s=2,
     ramp_rates="4,8,12,16,20,24",
     stage_s=30,
-    drop_after_ms=40,
+    drop_after_ms=100,
 )
 
 PROFILES = {profile.name: profile for profile in (H100, FAST)}

@@ -163,6 +163,13 @@ function slos(extra) {
   };
 }
 
+/** A smoke: the suite end to end, a few cold asks on whatever machine runs it. It holds
+ * what is a bug at any speed; its latencies are reported against the SLOs, not held: they
+ * say nothing of speed (`steady` does). */
+function smokeThresholds() {
+  return { ...ALWAYS, failed: [`rate<${config.maxErrorRate}`], http_5xx: ['count==0'] };
+}
+
 /** A burst: refusals (and their queueing) are its point; not one 5xx, even an overload 503. */
 function burstThresholds(extra) {
   return { ...ALWAYS, http_5xx: ['count==0'], ...extra };
@@ -183,7 +190,8 @@ function rampThresholds(extra) {
 
 /** k6 options for SCENARIO; `extra`: the script's own SLO thresholds. */
 export function options(extra = {}) {
-  const thresholds = { ramp: rampThresholds, burst: burstThresholds }[SCENARIO] || slos;
+  const thresholds =
+    { smoke: smokeThresholds, ramp: rampThresholds, burst: burstThresholds }[SCENARIO] || slos;
   return {
     scenarios: { [SCENARIO]: { ...executor(), gracefulStop: `${config.timeoutS + 30}s` } },
     thresholds: thresholds(extra),

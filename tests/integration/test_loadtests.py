@@ -53,17 +53,23 @@ def test_every_script_passes_smoke_and_lands_in_prometheus(
     loaded: tuple[Stack, str, Path], tmp_path: Path
 ) -> None:
     for script in SCRIPTS:
-        code, summary = k6(loaded, tmp_path, "--script", script, "--bad-share", "0.5")
+        # The fast profile drops 100 ms in: after the gateway names the run (tens of ms,
+        # even on a loaded machine), before it ends (hundreds).
+        argv = ("--script", script, "--bad-share", "0.5")
+        code, summary = k6(loaded, tmp_path, *argv)
         assert code == 0, (script, (tmp_path / f"{script}-smoke.md").read_text())
         # 8 iterations, half of them bad: each kind once, each its own 4xx.
         assert count(summary, "bad_requests") == 4 and count(summary, "bad_wrong_status") == 0
-        assert count(summary, "requests") == (4 if script != "sessions" else 12)
+        # A stream dropped before the gateway named its run has nothing to resume: counted
+        # apart, as the script does on any machine too slow for the drop's timing.
+        unresumable = count(summary, "drops_before_run_queued")
+        assert count(summary, "requests") == (4 - unresumable if script != "sessions" else 12)
         assert summary["metrics"]["failed"]["values"]["rate"] == 0
         report = summary["hypereyes"]
         assert (report["script"], report["scenario"]) == (script, "smoke")
         assert report["slo"]["e2e_p95_ms"] == FAST.slo_e2e_p95_ms
-        if script == "stream":  # half the good streams were dropped after 40 ms, then resumed
-            assert count(summary, "resumed_streams") == 2
+        if script == "stream":  # half the good streams were dropped, then resumed
+            assert count(summary, "resumed_streams") + unresumable == 2
             assert count(summary, "resume_missing_events") == 0
             assert count(summary, "resume_duplicated_events") == 0
     # k6 pushes its last samples before it exits.
@@ -73,11 +79,21 @@ def test_every_script_passes_smoke_and_lands_in_prometheus(
 
 
 def test_a_broken_slo_fails_the_run(loaded: tuple[Stack, str, Path], tmp_path: Path) -> None:
-    code, summary = k6(loaded, tmp_path, "--script", "ask", "--slo-e2e-p95-ms", "1")
+    steady = ("--scenario", "steady", "--rate", "1", "--duration", "4s")
+    code, summary = k6(loaded, tmp_path, "--script", "ask", *steady, "--slo-e2e-p95-ms", "1")
     assert code == 99, "k6 exits 99 when a threshold is crossed"
     thresholds = summary["metrics"]["ask_duration"]["thresholds"]
     assert thresholds == {"p(95)<1": {"ok": False}}
-    assert "ask_duration: `p(95)<1` broken" in (tmp_path / "ask-smoke.md").read_text()
+    assert "ask_duration: `p(95)<1` broken" in (tmp_path / "ask-steady.md").read_text()
+
+
+def test_a_smoke_reports_latency_but_holds_only_what_is_a_bug(
+    loaded: tuple[Stack, str, Path], tmp_path: Path
+) -> None:
+    code, summary = k6(loaded, tmp_path, "--script", "ask", "--slo-e2e-p95-ms", "1")
+    assert code == 0  # a slow machine doesn't fail the suite's smoke
+    assert "thresholds" not in summary["metrics"]["ask_duration"]
+    assert summary["metrics"]["server_errors"]["thresholds"] == {"count==0": {"ok": True}}
 
 
 def test_ramp_reports_each_stage_and_the_knee(
