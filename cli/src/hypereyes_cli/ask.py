@@ -16,6 +16,7 @@ from typing import Any, TextIO
 import httpx
 from pydantic import ValidationError
 
+from hypereyes.errors import error_message
 from hypereyes_cli.up import DEV_KEY_FILE
 from hypereyes_orchestrator.events import (
     EVENT,
@@ -94,11 +95,7 @@ def _read(path: Path) -> bytes:
 
 
 def _error(response: httpx.Response) -> str:
-    try:
-        message = response.json()["error"]["message"]
-    except (ValueError, KeyError, TypeError):
-        message = response.text[:200]
-    return f"the gateway refused ({response.status_code}): {message}"
+    return f"the gateway refused ({response.status_code}): {error_message(response.content)}"
 
 
 def _frames(lines: Iterable[str]) -> Iterator[tuple[str, str]]:

@@ -82,14 +82,16 @@ def read(path: Path) -> list[Record]:
     if not path.exists():
         return []
     latest: dict[str, Record] = {}
-    lines = path.read_text(encoding="utf-8").splitlines()
+    data = path.read_bytes()
+    lines = data.decode("utf-8").splitlines()
+    torn = not data.endswith(b"\n")
     for number, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
             record = Record.model_validate_json(line)
         except ValidationError as exc:
-            if number == len(lines) and not path.read_bytes().endswith(b"\n"):
+            if number == len(lines) and torn:
                 continue
             why = exc.errors()[0]["msg"]
             raise ResultsError(f"{path}:{number}: not a result record ({why})") from None
@@ -102,11 +104,11 @@ class Appender:
 
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        if path.exists():
-            data = path.read_bytes()
-            if data and not data.endswith(b"\n"):  # a torn last line: dropped, never asked
-                with path.open("r+b") as torn:
-                    torn.truncate(data.rfind(b"\n") + 1)
+        if path.exists() and path.stat().st_size:
+            with path.open("r+b") as existing:
+                existing.seek(-1, os.SEEK_END)
+                if existing.read(1) != b"\n":  # a torn last line: dropped, never asked
+                    existing.truncate(path.read_bytes().rfind(b"\n") + 1)
         self._file = path.open("a", encoding="utf-8")
 
     def write(self, record: Record) -> None:

@@ -18,6 +18,7 @@ from typing import Any, Literal
 import httpx
 from pydantic import ValidationError
 
+from hypereyes.errors import error_message
 from hypereyes_eval import records
 from hypereyes_eval.bench import Bench, Item
 from hypereyes_eval.judges import Judge, JudgeUnavailable
@@ -124,6 +125,8 @@ class Evaluation:
         self.options = options
         self.judge = judge
         self.out = out
+        self.asked = options_record(options)
+        """What every record says it was asked with."""
         self.tally = Tally()
         self.on_record: Callable[[Record, Tally], None] | None = None
         """Told of each record as it is written (a progress bar)."""
@@ -131,8 +134,7 @@ class Evaluation:
     def pending(self) -> list[Item]:
         """The items still to ask; refuses a results file asked with other options."""
         earlier = records.read(self.out)
-        asked = options_record(self.options)
-        if earlier and earlier[0].options != asked:
+        if earlier and earlier[0].options != self.asked:
             raise records.ResultsError(
                 f"{self.out} holds results asked with other options "
                 f"({earlier[0].options}); use another --out, or the same options"
@@ -184,7 +186,7 @@ class Evaluation:
             question=item.question,
             answers=item.answers,
             category=item.category,
-            options=options_record(self.options),
+            options=self.asked,
             status="error",
             asks=0,
         )
@@ -240,12 +242,8 @@ def _retry_after(response: httpx.Response) -> float:
 
 
 def _failed(record: Record, kind: ErrorKind, message: str, status: int | None = None) -> Record:
-    record.status, record.error_kind, record.error, record.http_status = (
-        "error",
-        kind,
-        message,
-        status,
-    )
+    record.status, record.error_kind = "error", kind
+    record.error, record.http_status = message, status
     return record
 
 
@@ -272,10 +270,7 @@ def _answered(record: Record, response: httpx.Response) -> Record:
 
 
 def _message(response: httpx.Response) -> str:
-    try:
-        return f"HTTP {response.status_code}: {response.json()['error']['message']}"
-    except (ValueError, KeyError, TypeError):
-        return f"HTTP {response.status_code}: {response.text[:200]}"
+    return f"HTTP {response.status_code}: {error_message(response.content)}"
 
 
 async def judge_record(judge: Judge, record: Record) -> Judgement:

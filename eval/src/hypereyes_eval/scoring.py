@@ -42,7 +42,6 @@ class Summary:
     items: int
     correct: int
     unjudged: int
-    acc: float
     f1: float | None
     tokens_k: float | None
     t_c: float | None
@@ -51,6 +50,11 @@ class Summary:
     p95_ms: float | None
     failures: dict[str, int] = field(default_factory=dict)
     """Items that did not complete: by run status, or by error kind."""
+
+    @property
+    def acc(self) -> float:
+        """Of all items, in [0, 1]."""
+        return self.correct / self.items if self.items else 0.0
 
     @property
     def cas(self) -> float | None:
@@ -73,7 +77,6 @@ def summarize(label: str, records: Sequence[Record]) -> Summary:
         items=len(records),
         correct=sum(r.correct for r in records),
         unjudged=sum(r.judgement is None or r.judgement.correct is None for r in records),
-        acc=sum(r.correct for r in records) / len(records) if records else 0.0,
         f1=_mean(f1s),
         tokens_k=_mean([r.usage.total_tokens / 1000 for r in ran if r.usage]),
         t_c=_mean([r.tool_rounds or 0 for r in ran]),

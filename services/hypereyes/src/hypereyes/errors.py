@@ -11,7 +11,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException
 
 log = logging.getLogger(__name__)
@@ -39,6 +39,15 @@ class ErrorDetail(BaseModel):
 
 class ErrorResponse(BaseModel):
     error: ErrorDetail
+
+
+def error_message(content: bytes) -> str:
+    """What an error response says, for a client to show: the body's `error.message`
+    (ours, or OpenAI's), else the body's first 200 characters."""
+    try:
+        return ErrorResponse.model_validate_json(content).error.message
+    except ValidationError:
+        return content[:200].decode(errors="replace")
 
 
 def error_type(status: int) -> str:
