@@ -67,6 +67,7 @@ class EngineFactory(Protocol):
         search: str | httpx.AsyncClient | None = None,
         *,
         retries: int = 0,
+        media_by_uuid: bool = True,
     ) -> Engine: ...
 
 
@@ -82,10 +83,14 @@ async def engine_for(adapter_app: httpx.AsyncClient) -> AsyncIterator[EngineFact
         search: str | httpx.AsyncClient | None = None,
         *,
         retries: int = 0,
+        media_by_uuid: bool = True,
     ) -> Engine:
         policy_url = policy if isinstance(policy, str) else str(policy.base_url)
         settings = OrchestratorSettings(
-            POLICY_URL=policy_url, POLICY_MAX_RETRIES=retries, POLICY_BACKOFF_S=0.01
+            POLICY_URL=policy_url,
+            POLICY_MAX_RETRIES=retries,
+            POLICY_BACKOFF_S=0.01,
+            POLICY_MEDIA_BY_UUID=media_by_uuid,
         )
         search = adapter_app if search is None else search
         policy_client = PolicyClient(settings)

@@ -18,6 +18,7 @@ import re
 
 import httpx
 import pytest
+from prometheus_client import REGISTRY
 
 from demo.mosaics import HERE, MOSAICS, Mosaic
 from hypereyes_cli.supervisor import free_port
@@ -84,6 +85,57 @@ async def test_the_observation_is_byte_for_byte_the_protocols(
     )
     assert text.endswith(f"</tool_response>原始问题（Original Question）： {mosaic.question}")
     assert result.messages[0]["content"].startswith("You are a multimodal intelligent assistant")
+
+
+def _images_sent() -> dict[str, float]:
+    """The images this process has sent to policies, by form, and the resent turns."""
+    counts = {
+        form: REGISTRY.get_sample_value("hypereyes_policy_images_total", {"form": form}) or 0.0
+        for form in ("data", "uuid")
+    }
+    counts["resends"] = REGISTRY.get_sample_value("hypereyes_policy_media_resends_total") or 0.0
+    return counts
+
+
+def _spent(before: dict[str, float]) -> dict[str, float]:
+    return {key: value - before[key] for key, value in _images_sent().items()}
+
+
+async def test_each_image_goes_to_the_policy_once_then_by_uuid(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    mosaic = MOSAICS[0]  # two pictures: look (2 crops), read, answer
+    image = (HERE / mosaic.file).read_bytes()
+    sim = await sim_app()
+    before = _images_sent()
+    lean = await engine_for(sim).run(mosaic.question, [image])
+    # Turn 1 the mosaic; turn 2 the mosaic by uuid and the 2 crops; turn 3 all 3 by uuid.
+    assert _spent(before) == {"data": 3, "uuid": 4, "resends": 0}
+    before = _images_sent()
+    full = await engine_for(sim, media_by_uuid=False).run(mosaic.question, [image])
+    assert _spent(before) == {"data": 1 + 3 + 3, "uuid": 0, "resends": 0}
+    assert lean.status == full.status == "completed"
+    assert [(t.raw, t.prompt_tokens) for t in lean.trajectory] == [
+        (t.raw, t.prompt_tokens) for t in full.trajectory
+    ]
+    assert lean.messages == full.messages  # the conversation itself is the same
+
+
+async def test_a_policy_that_lost_the_images_gets_them_again(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    """A policy-sim that keeps no image answers every turn that names one by uuid with
+    vLLM's cache miss: each such turn is sent once more with the bytes, and the run ends
+    as it would have."""
+    mosaic = MOSAICS[0]
+    image = (HERE / mosaic.file).read_bytes()
+    expected = await engine_for(await sim_app()).run(mosaic.question, [image])
+    forgetful = await sim_app(SIM_MM_CACHE_MB=0)
+    before = _images_sent()
+    result = await engine_for(forgetful).run(mosaic.question, [image])
+    assert _spent(before) == {"data": 1 + 3 + 3, "uuid": 0, "resends": 2}
+    assert result.status == "completed"
+    assert [t.raw for t in result.trajectory] == [t.raw for t in expected.trajectory]
 
 
 async def test_tool_budget_hints_and_exhaustion(

@@ -632,6 +632,27 @@ CASES = [
     ),
     pytest.param(chat(user(), stop=["\n"]), 400, "`stop` is not supported", id="chat-stop"),
     pytest.param(
+        chat(
+            {
+                "role": "user",
+                "content": [
+                    {"type": "image_url", "image_url": None, "uuid": "a" * 64},
+                    {"type": "text", "text": "And this?"},
+                ],
+            }
+        ),
+        400,
+        "images sent by `uuid` alone are not supported",
+        id="chat-image-by-uuid",
+    ),
+    pytest.param(
+        chat({"role": "user", "content": [{"type": "image_url", "image_url": None}]}),
+        400,
+        "messages[0].content[0].image_url: Value error, an image part without `image_url` "
+        "needs the `uuid` of one sent",
+        id="chat-image-without-url",
+    ),
+    pytest.param(
         chat(user(), modalities=["text", "audio"]),
         400,
         "only the text modality",

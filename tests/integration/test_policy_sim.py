@@ -164,6 +164,24 @@ async def test_a_single_photo_is_searched_whole(start_sim: SimFactory) -> None:
     assert call.arguments == {"image_id": "img_0"}
 
 
+async def test_an_image_sent_with_a_uuid_may_be_named_by_it_alone_as_vllm_allows(
+    start_sim: SimFactory,
+) -> None:
+    client = openai.AsyncOpenAI(base_url=start_sim(), api_key="unused", max_retries=0)
+    full: Any = [user_turn(mosaic(["coins.jpg", "coffee.jpg"], 2), "What?")]
+    full[0]["content"][0]["uuid"] = "mosaic-1"
+    lean: Any = [json.loads(json.dumps(full[0]))]
+    lean[0]["content"][0]["image_url"] = None
+    first = await client.chat.completions.create(model=MODEL, messages=full, stop=STOPS)
+    again = await client.chat.completions.create(model=MODEL, messages=lean, stop=STOPS)
+    assert again.choices[0].message.content == first.choices[0].message.content
+    assert again.usage == first.usage  # the image's tokens counted as before
+    lean[0]["content"][0]["uuid"] = "never-sent"
+    with pytest.raises(openai.BadRequestError) as refused:
+        await client.chat.completions.create(model=MODEL, messages=lean, stop=STOPS)
+    assert "Cache miss for image at index 0 but data is not provided." in str(refused.value)
+
+
 async def test_streaming_gives_the_same_completion_and_usage_last(start_sim: SimFactory) -> None:
     client = openai.AsyncOpenAI(base_url=start_sim(), api_key="unused", max_retries=0)
     messages: Any = [user_turn(mosaic(["coins.jpg", "coffee.jpg", "chelsea.jpg"], 3), "What?")]

@@ -165,11 +165,15 @@ def test_search_thumbnail_is_a_1024px_q95_jpeg_and_deterministic() -> None:
 
 def test_derived_images_are_deterministic() -> None:
     data = encode(gradient(300, 200), "PNG")
+    box = [0.1, 0.1, 0.8, 0.9]
     crops = [
-        images.encode_png(images.crop_box(images.decode_image(data).image, [0.1, 0.1, 0.8, 0.9]))
+        images.encode_lossless(images.crop_box(images.decode_image(data).image, box))
         for _ in range(2)
     ]
     assert crops[0] == crops[1]
+    # Lossless: the policy sees the crop's exact pixels.
+    decoded = Image.open(io.BytesIO(crops[0]))
+    assert decoded.tobytes() == images.crop_box(images.decode_image(data).image, box).tobytes()
 
 
 def _highest(band: Image.Image) -> float:

@@ -24,11 +24,17 @@ not asserted.
      fetch of each image, and waiting for the cap).
 2. CPU time per run: the worker process's user + system CPU over each level's runs.
 3. Fan-out: the tool time of a round of 8 regions over that of a round of 1 region
-   (medians). Serial crop-then-search would be 8; the target is at most 1.15.
+   (medians). Serial crop-then-search would be 8; the target is at most 1.05.
+4. CPU per ask, per process: the same 3-round image runs, and text-only asks (one round
+   of 3 queries, then the answer), asked through a gateway (`POST /v1/ask`, `--cpu-at-once`
+   at a time): the user + system CPU of the gateway, the worker and the adapter (from
+   /proc, the processes' own counters) over the asks, divided by their number, and the
+   same processes' CPU while idle (heartbeats, metrics), per second, to set it apart.
 """
 
 import argparse
 import asyncio
+import base64
 import json
 import random
 import statistics
@@ -37,18 +43,27 @@ import tempfile
 import time
 from pathlib import Path
 
+import httpx
 from PIL import Image, ImageDraw
 from redis.asyncio import BlockingConnectionPool, Redis
 
 from hypereyes.images import encode_jpeg
 from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
+from hypereyes_gateway.auth import digest
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.client import OrchestratorClient
-from tests.procs import start_fake_serpapi, start_policy_sim, start_search_adapter, start_worker
+from tests.procs import (
+    start_fake_serpapi,
+    start_gateway,
+    start_policy_sim,
+    start_search_adapter,
+    start_worker,
+)
 
 LEFT = [[0, 0, 0.5, 0.5], [0.5, 0, 1, 0.5], [0, 0.5, 0.5, 1], [0.5, 0.5, 1, 1]]
 RIGHT = [[0.1, 0.1, 0.6, 0.6], [0.4, 0.1, 0.9, 0.6], [0.1, 0.4, 0.6, 0.9], [0.4, 0.4, 0.9, 0.9]]
 ANSWER = "<reason>Done.</reason><answer>a synthetic picture</answer>"
+API_KEY = "hx-bench-key"
 
 
 def image_search(boxes: list[list[float]]) -> str:
@@ -145,8 +160,84 @@ class Bench:
         )
 
 
+def text_only(question: str) -> list[str]:
+    return [text_search([f"{question} topic {k}" for k in range(3)]), ANSWER]
+
+
+class Asks:
+    """Asks through the gateway, and the CPU they cost each of the project's processes."""
+
+    def __init__(self, http: httpx.AsyncClient, procs: dict[str, Process]) -> None:
+        self.http = http
+        self.procs = procs
+
+    def cpu(self) -> dict[str, float]:
+        return {name: cpu_seconds(proc.popen.pid) for name, proc in self.procs.items()}
+
+    async def ask(self, kind: str, n: int) -> None:
+        body: dict[str, object] = {"question": f"{kind} {n}"}
+        if kind == "ask":
+            image = base64.b64encode(synthetic_image(2_000_000 + n)).decode()
+            body["images"] = [{"data": image}]
+        response = await self.http.post("/v1/ask", json=body)
+        answer = response.json()
+        if response.status_code != 200 or answer.get("status") != "completed":
+            raise RuntimeError(f"{kind} {n}: {response.status_code} {answer}")
+
+    async def idle(self, seconds: float) -> dict[str, float]:
+        before = self.cpu()
+        await asyncio.sleep(seconds)
+        return {k: (v - before[k]) / seconds * 1000 for k, v in self.cpu().items()}
+
+    async def per_ask(self, kind: str, runs: int, at_once: int) -> dict[str, float]:
+        queue = list(range(runs))
+
+        async def loop() -> None:
+            while queue:
+                await self.ask(kind, queue.pop(0))
+
+        before = self.cpu()
+        await asyncio.gather(*(loop() for _ in range(at_once)))
+        return {k: (v - before[k]) / runs * 1000 for k, v in self.cpu().items()}
+
+
+def cpu_line(label: str, figures: dict[str, float], unit: str) -> str:
+    parts = [f"{name} {ms:.1f}" for name, ms in figures.items()]
+    return f"{label}: " + ", ".join(parts) + f"; all {sum(figures.values()):.1f} {unit}"
+
+
+async def cpu_per_ask(
+    args: argparse.Namespace, redis_url: str, adapter_url: str, procs: dict[str, Process]
+) -> None:
+    gateway, gateway_url = start_gateway(
+        {
+            "REDIS_URL": redis_url,
+            "HYPEREYES_API_KEYS": digest(API_KEY),
+            "GATEWAY_RATE_LIMIT_RPM": "1000000",
+            "GATEWAY_MAX_CONCURRENT_RUNS": "1000",
+            "LOG_LEVEL": "warning",
+        }
+    )
+    try:
+        headers = {"Authorization": f"Bearer {API_KEY}"}
+        async with httpx.AsyncClient(base_url=gateway_url, headers=headers, timeout=120) as http:
+            asks = Asks(http, {"gateway": gateway, **procs})
+            await asks.ask("ask", args.cpu_runs - 1)  # warm-up: its first image and imports
+            await asks.ask("text", args.cpu_runs - 1)
+            idle = await asks.idle(5)
+            print(cpu_line("idle, CPU per second", idle, "ms/s"))
+            for kind, what in (("ask", "3-round image ask"), ("text", "text-only ask")):
+                spent = await asks.per_ask(kind, args.cpu_runs - 1, args.cpu_at_once)
+                print(cpu_line(f"CPU per {what} ({args.cpu_at_once} at once)", spent, "ms"))
+    finally:
+        gateway.stop()
+
+
 def script(path: Path, args: argparse.Namespace) -> None:
     lines = [{"question": f"run {n}", "turns": three_rounds(f"run {n}")} for n in range(args.runs)]
+    for n in range(args.cpu_runs):
+        lines.append({"question": f"ask {n}", "turns": three_rounds(f"ask {n}")})
+        lines.append({"question": f"text {n}", "turns": text_only(f"text {n}")})
     for i in range(args.fan_out_repeats):
         for boxes in (1, 8):
             lines.append({"question": f"fan-out {boxes} {i}", "turns": one_round(boxes)})
@@ -209,6 +300,8 @@ async def run(args: argparse.Namespace) -> None:
                 print(f"{concurrency:>3} at once | worker CPU per run: {per_run:.1f} ms")
                 offset += runs
             await bench.fan_out(args.fan_out_repeats, 1_000_000)
+            procs_by_name = {"worker": worker, "adapter": adapter}
+            await cpu_per_ask(args, redis_url, adapter_url, procs_by_name)
             await redis.aclose()
         finally:
             for proc in procs:
@@ -230,6 +323,8 @@ def main() -> None:
     )
     parser.add_argument("--waves", type=int, default=2, help="runs per level: waves × level")
     parser.add_argument("--fan-out-repeats", type=int, default=7)
+    parser.add_argument("--cpu-runs", type=int, default=40, help="asks of each kind for CPU")
+    parser.add_argument("--cpu-at-once", type=int, default=8, help="asks in flight for CPU")
     sys.stdout.reconfigure(line_buffering=True)  # type: ignore[union-attr]
     asyncio.run(run(parser.parse_args()))
 

@@ -41,9 +41,20 @@ def _refused(param: str, message: str) -> PydanticCustomError:
 
 
 class RequestMessage(ChatMessage):
-    """Tool messages are refused: the agent runs its own tools."""
+    """Tool messages are refused: the agent runs its own tools; so are images by `uuid`
+    alone: the gateway keeps no image from one request to the next."""
 
     role: Literal["system", "developer", "user", "assistant"]
+
+    @model_validator(mode="after")
+    def _images_with_data(self) -> Self:
+        if any(part.image_url is None for part in self.image_parts()):
+            raise _refused(
+                "messages",
+                "an image part needs its `image_url`: images sent by `uuid` alone are not "
+                "supported (the gateway keeps no image between requests)",
+            )
+        return self
 
 
 class ChatRequest(BaseChatRequest):

@@ -74,7 +74,9 @@ def describe_location(loc: Sequence[int | str]) -> str:
     previous: int | str | None = None
     for part in loc:
         # A tagged union repeats its tag (our tags are field names): entries[0].text.text.
+        # A union names the member it tried (`list[tagged-union[…]]`): not a field.
         skip = part == previous or (part in ("body", "query", "path") and not out)
+        skip = skip or (isinstance(part, str) and "[" in part)
         previous = part
         if skip:
             continue
@@ -83,7 +85,7 @@ def describe_location(loc: Sequence[int | str]) -> str:
 
 
 def validation_message(errors: Sequence[Any]) -> tuple[str, str | None]:
-    first = errors[0]
+    first = _closest(errors)
     if first.get("type") == "json_invalid":
         return (
             f"the body is not valid JSON ({first.get('ctx', {}).get('error', 'parse error')})",
@@ -94,6 +96,20 @@ def validation_message(errors: Sequence[Any]) -> tuple[str, str | None]:
         return "the body must be a JSON object (Content-Type: application/json)", None
     more = f" (and {len(errors) - 1} more problems)" if len(errors) > 1 else ""
     return f"{param}: {first.get('msg', 'invalid')}{more}", param
+
+
+def _closest(errors: Sequence[Any]) -> Any:
+    """The first error, unless it is a union member of the wrong type (`content` is not a
+    string) and another member got further (`content[0].image_url`): then that one."""
+    first = errors[0]
+    loc = tuple(first.get("loc", ()))
+    if not str(first.get("type", "")).endswith("_type") or not loc:
+        return first
+    for other in errors[1:]:
+        other_loc = tuple(other.get("loc", ()))
+        if other_loc[: len(loc) - 1] == loc[:-1] and len(other_loc) > len(loc):
+            return other
+    return first
 
 
 def install_error_handlers(app: FastAPI) -> None:

@@ -241,11 +241,17 @@ def crop_source(image: Image.Image, *, max_pixels: int = CROP_SOURCE_MAX_PIXELS)
     return image.resize(size, Image.Resampling.LANCZOS)
 
 
-def encode_png(image: Image.Image) -> bytes:
-    # Level 1: a third of level 6's CPU on photos for about 4 % more bytes (measured on the
-    # demo mosaics: 47 vs 140 ms for a 1024×688 picture), and these bytes only cross a LAN.
+def encode_lossless(image: Image.Image) -> bytes:
+    """The image's exact pixels for the policy, as an uncompressed BMP.
+
+    The model was trained on a crop's exact pixels, so the format is lossless, and vLLM's
+    loader (Pillow) reads BMP. Measured on the demo images' crops (`images/bench`): 0.25 ms
+    to encode and 0.19 ms to decode, against PNG level 1's 7.7 and 2.8 ms and lossless
+    WebP's 4.0 and 2.2 ms, for twice PNG's bytes (3 bytes a pixel) — bytes that cross a LAN
+    once per run, as the policy client sends an image's data only until vLLM holds it.
+    """
     out = io.BytesIO()
-    image.save(out, format="PNG", optimize=False, compress_level=1)
+    image.save(out, format="BMP")
     return out.getvalue()
 
 
@@ -256,7 +262,10 @@ def encode_jpeg(image: Image.Image, *, quality: int = SEARCH_JPEG_QUALITY) -> by
 
 
 def search_thumbnail_image(image: Image.Image) -> Image.Image:
-    """A copy with its long side at most 1024 px: what a search backend looks at."""
+    """The image with its long side at most 1024 px (a copy, if it was longer): what a
+    search backend looks at."""
+    if max(image.size) <= SEARCH_THUMBNAIL_SIDE:
+        return image
     thumb = image.copy()
     thumb.thumbnail((SEARCH_THUMBNAIL_SIDE, SEARCH_THUMBNAIL_SIDE), Image.Resampling.LANCZOS)
     return thumb

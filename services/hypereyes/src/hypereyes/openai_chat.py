@@ -15,9 +15,9 @@ where OpenAI and vLLM leave it out (`Omitted`), and sent as `null` where they se
 import time
 import uuid
 from collections.abc import Sequence
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 def _is_none(value: Any) -> bool:
@@ -45,9 +45,16 @@ class ImageURL(BaseModel):
 
 class ImagePart(BaseModel):
     type: Literal["image_url"]
-    image_url: ImageURL
+    image_url: ImageURL | None
+    """None: the image sent earlier under `uuid`, taken from vLLM's multimodal cache."""
     uuid: str | None = None
     """vLLM's multimodal cache key for the image (the orchestrator sends its sha256)."""
+
+    @model_validator(mode="after")
+    def _data_or_uuid(self) -> Self:
+        if self.image_url is None and self.uuid is None:
+            raise ValueError("an image part without `image_url` needs the `uuid` of one sent")
+        return self
 
 
 ContentPart = Annotated[TextPart | ImagePart, Field(discriminator="type")]
@@ -68,7 +75,13 @@ class ChatMessage(BaseModel):
     def image_urls(self) -> list[str]:
         if not isinstance(self.content, list):
             return []
-        return [p.image_url.url for p in self.content if isinstance(p, ImagePart)]
+        parts = (p for p in self.content if isinstance(p, ImagePart))
+        return [p.image_url.url for p in parts if p.image_url is not None]
+
+    def image_parts(self) -> list[ImagePart]:
+        if not isinstance(self.content, list):
+            return []
+        return [p for p in self.content if isinstance(p, ImagePart)]
 
 
 # Requests

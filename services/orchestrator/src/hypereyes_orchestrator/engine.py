@@ -28,6 +28,7 @@ from hypereyes_orchestrator.conversation import Parts, after_turn, conversation,
 from hypereyes_orchestrator.policy import Completion, PolicyError, PolicyUnavailable
 from hypereyes_orchestrator.state import RunState
 from hypereyes_orchestrator.tools import Round, run_round
+from hypereyes_orchestrator.transcript import Transcript
 from hypereyes_search.client import SearchClient
 
 DECODES_AT_ONCE = 2
@@ -46,8 +47,10 @@ class Policy(Protocol):
     """What the engine needs of a policy: one turn of the conversation (`PolicyClient`
     speaks to vLLM or policy-sim; tests may bring their own)."""
 
+    def transcript(self, messages: list[dict[str, Any]]) -> Transcript: ...
+
     async def complete(
-        self, messages: list[dict[str, Any]], options: RunOptions, *, last: bool = False
+        self, transcript: Transcript, options: RunOptions, *, last: bool = False
     ) -> Completion: ...
 
 
@@ -71,6 +74,7 @@ class _Run:
         self.profile = obs.PROFILES[state.options.profile]
         self.parts: Parts = {}
         self.messages: list[dict[str, Any]] = []
+        self.transcript = Transcript(self.messages)
         self.began = time.monotonic()
         self.status: RunStatus = "budget_exhausted"
         self.answer: str | None = None
@@ -156,6 +160,7 @@ class Engine:
         async with self._decoding:
             run.parts = await asyncio.to_thread(restore, state, images)
         run.messages = conversation(state, run.parts)
+        run.transcript = self._policy.transcript(run.messages)
 
     @staticmethod
     async def _until_cancelled(run: _Run, loop: Coroutine[Any, Any, None]) -> None:
@@ -211,7 +216,7 @@ class Engine:
         asked = time.monotonic()
         try:
             completion = await self._policy.complete(
-                run.messages, state.options, last=not _calls_allowed(state, index)
+                run.transcript, state.options, last=not _calls_allowed(state, index)
             )
         finally:
             policy_s = time.monotonic() - asked

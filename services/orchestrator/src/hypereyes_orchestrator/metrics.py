@@ -59,3 +59,19 @@ CHECKPOINT_BYTES = Histogram(
     "Size of a run's checkpoint.",
     buckets=(1e3, 4e3, 16e3, 64e3, 256e3, 1e6, 4e6),
 )
+POLICY_IMAGES = Counter(
+    "hypereyes_policy_images_total",
+    "Images in the requests sent to the policy, by form: `data` (the bytes) or `uuid` "
+    "(the key of an image vLLM holds).",
+    ["form"],
+)
+POLICY_REQUEST_BYTES = Histogram(
+    "hypereyes_policy_request_bytes",
+    "Size of a request's body sent to the policy.",
+    buckets=(1e3, 4e3, 16e3, 64e3, 256e3, 1e6, 4e6, 16e6),
+)
+MEDIA_RESENDS = Counter(
+    "hypereyes_policy_media_resends_total",
+    "Turns sent again with every image's bytes because the policy refused the turn that "
+    "named images by uuid (evicted from its cache, restarted, another replica).",
+)

@@ -6,34 +6,38 @@ back off (full jitter) on 429, 5xx, timeouts and connection errors only.
 """
 
 import asyncio
+import logging
+import time
 from dataclasses import dataclass
 from typing import Any
 
 import aiohttp
 from opentelemetry import trace
-from pydantic import TypeAdapter, ValidationError
+from pydantic import ValidationError
+from pydantic_core import to_json
 from tenacity import AsyncRetrying, retry_if_exception, stop_after_attempt, wait_random_exponential
 
 from hypereyes.http_session import HttpSession
-from hypereyes.openai_chat import (
-    ChatCompletion,
-    ChatMessage,
-    OpenAIErrorResponse,
-    StructuredOutputs,
-    VLLMChatRequest,
-)
+from hypereyes.openai_chat import ChatCompletion, OpenAIErrorResponse, StructuredOutputs
 from hypereyes.protocol.actions import clean_text
 from hypereyes.protocol.constraints import actions, answer_only
+from hypereyes_orchestrator import metrics
 from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.settings import OrchestratorSettings
+from hypereyes_orchestrator.transcript import Body, Transcript
 
 STOPS = ["</tool_call>", "</answer>"]
-_MESSAGES = TypeAdapter(list[ChatMessage])
+RESEND_WARNING_EVERY_S = 60.0
+log = logging.getLogger(__name__)
 _tracer = trace.get_tracer(__name__)
 
 
 class PolicyError(Exception):
     """The policy refused the request (a 4xx): retrying would not help."""
+
+    def __init__(self, message: str, status: int | None = None) -> None:
+        super().__init__(message)
+        self.status = status
 
 
 class PolicyUnavailable(Exception):
@@ -61,6 +65,7 @@ class PolicyClient:
         # A turn past the connection limit waits for one, unbounded here: the run's own
         # timeout bounds it. Connecting and each read are bounded.
         timeout_s = settings.POLICY_TIMEOUT_S
+        self._warned_at = -RESEND_WARNING_EVERY_S
         self._http = HttpSession(
             limit=settings.POLICY_MAX_CONNECTIONS,
             timeout=aiohttp.ClientTimeout(sock_connect=timeout_s, sock_read=timeout_s),
@@ -70,41 +75,74 @@ class PolicyClient:
     def model(self) -> str:
         return self._settings.POLICY_MODEL
 
+    def transcript(self, messages: list[dict[str, Any]]) -> Transcript:
+        """A run's conversation as this client sends it (`messages` only grows)."""
+        return Transcript(messages, by_uuid=self._settings.POLICY_MEDIA_BY_UUID)
+
     async def complete(
-        self, messages: list[dict[str, Any]], options: RunOptions, *, last: bool = False
+        self, transcript: Transcript, options: RunOptions, *, last: bool = False
     ) -> Completion:
         """One turn. `last`: no tool call is allowed any more (the answer is due)."""
-        request = VLLMChatRequest(
-            model=self.model,
-            messages=_MESSAGES.validate_python(messages),
-            temperature=options.temperature,
-            top_p=options.top_p,
-            max_tokens=options.max_tokens_per_turn,
-            stop=STOPS,
-            include_stop_str_in_output=True,
-            seed=options.seed,
-            structured_outputs=self._grammar(last),
-        )
+        params = self._params(options, last)
+        with _tracer.start_as_current_span(
+            f"chat {self.model}",
+            kind=trace.SpanKind.CLIENT,
+            attributes={"gen_ai.operation.name": "chat", "gen_ai.request.model": self.model},
+        ) as span:
+            body = await _body(transcript)
+            try:
+                completion = await self._send(params, body)
+            except PolicyError as exc:
+                if exc.status != 400 or not body.uuid_images:
+                    raise
+                # The policy no longer holds an image named by uuid alone: vLLM answers
+                # "Cache miss for image at index …" (with its processor cache off, a
+                # processor error). Once more with every image's bytes.
+                metrics.MEDIA_RESENDS.inc()
+                self._warn_resend()
+                transcript.forget()
+                body = await _body(transcript)
+                completion = await self._send(params, body)
+            transcript.taken(body)
+            span.set_attribute("gen_ai.usage.input_tokens", completion.prompt_tokens)
+            span.set_attribute("gen_ai.usage.output_tokens", completion.completion_tokens)
+            return completion
+
+    def _params(self, options: RunOptions, last: bool) -> bytes:
+        """The request's members besides `messages`, as JSON without its braces. What is
+        None is not sent: vLLM's defaults apply."""
+        grammar = self._grammar(last)
+        params = {
+            "model": self.model,
+            "temperature": options.temperature,
+            "top_p": options.top_p,
+            "max_tokens": options.max_tokens_per_turn,
+            "stop": STOPS,
+            "include_stop_str_in_output": True,
+            "seed": options.seed,
+            "structured_outputs": grammar.model_dump() if grammar else None,
+        }
+        return to_json({k: v for k, v in params.items() if v is not None})[1:-1]
+
+    async def _send(self, params: bytes, body: Body) -> Completion:
+        """The request, retried on what may pass (429, 5xx, timeouts, connection errors)."""
+        content = b'{"messages":' + body.json + b"," + params + b"}"
+        metrics.POLICY_REQUEST_BYTES.observe(len(content))
         retrying = AsyncRetrying(
             stop=stop_after_attempt(self._settings.POLICY_MAX_RETRIES + 1),
             wait=wait_random_exponential(multiplier=self._settings.POLICY_BACKOFF_S, max=10),
             retry=retry_if_exception(lambda e: isinstance(e, _Retryable)),
             reraise=True,
         )
-        with _tracer.start_as_current_span(
-            f"chat {self.model}",
-            kind=trace.SpanKind.CLIENT,
-            attributes={"gen_ai.operation.name": "chat", "gen_ai.request.model": self.model},
-        ) as span:
-            try:
-                async for attempt in retrying:
-                    with attempt:
-                        completion = await self._post(request)
-            except _Retryable as exc:
-                raise PolicyUnavailable(str(exc)) from None
-            span.set_attribute("gen_ai.usage.input_tokens", completion.prompt_tokens)
-            span.set_attribute("gen_ai.usage.output_tokens", completion.completion_tokens)
-            return completion
+        try:
+            async for attempt in retrying:
+                with attempt:
+                    completion = await self._post(content)
+        except _Retryable as exc:
+            raise PolicyUnavailable(str(exc)) from None
+        metrics.POLICY_IMAGES.labels("data").inc(body.data_images)
+        metrics.POLICY_IMAGES.labels("uuid").inc(body.uuid_images)
+        return completion
 
     def _grammar(self, last: bool) -> StructuredOutputs | None:
         """The action grammar (answer-only when the answer is due) under constrained decoding."""
@@ -113,13 +151,8 @@ class PolicyClient:
         grammar = answer_only if last else actions
         return StructuredOutputs(regex=grammar(self._settings.POLICY_CONSTRAINED_MAX_CHARS))
 
-    async def _post(self, request: VLLMChatRequest) -> Completion:
+    async def _post(self, content: bytes) -> Completion:
         try:
-            # Off the event loop: the body carries every attached image as base64. What was
-            # not set (or is None) is not sent: vLLM's defaults apply.
-            content = await asyncio.to_thread(
-                request.model_dump_json, exclude_unset=True, exclude_none=True
-            )
             headers = {"content-type": "application/json"}
             async with self._http().post(self._url, data=content, headers=headers) as response:
                 status, body = response.status, await response.read()
@@ -132,7 +165,8 @@ class PolicyClient:
         if status == 429 or status >= 500:
             raise _Retryable(f"the policy answered {status}")
         if status != 200:
-            raise PolicyError(f"the policy refused the turn ({status}): {_error(body)}")
+            message = f"the policy refused the turn ({status}): {_error(body)}"
+            raise PolicyError(message, status)
         try:
             answer = ChatCompletion.model_validate_json(body)
             choice = answer.choices[0]
@@ -147,6 +181,18 @@ class PolicyClient:
             cached_tokens=details.cached_tokens if details else None,
         )
 
+    def _warn_resend(self) -> None:
+        now = time.monotonic()
+        if now - self._warned_at < RESEND_WARNING_EVERY_S:
+            return
+        self._warned_at = now
+        log.warning(
+            "the policy refused a turn that named its images by uuid: sent again with their "
+            "bytes (hypereyes_policy_media_resends_total). Now and then: vLLM evicted them or "
+            "restarted. On every turn: vLLM's multimodal processor cache is off, or replicas "
+            "behind a balancer without session affinity; set POLICY_MEDIA_BY_UUID=false"
+        )
+
     async def aclose(self) -> None:
         await self._http.aclose()
 
@@ -157,3 +203,10 @@ def _error(body: bytes) -> str:
         return OpenAIErrorResponse.model_validate_json(body).error.message
     except ValidationError:
         return body[:200].decode(errors="replace")
+
+
+async def _body(transcript: Transcript) -> Body:
+    # Off the event loop when it encodes images (their base64 runs to megabytes).
+    if transcript.needs_encoding():
+        return await asyncio.to_thread(transcript.body)
+    return transcript.body()

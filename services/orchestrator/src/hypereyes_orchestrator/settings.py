@@ -38,6 +38,11 @@ class OrchestratorSettings(RunStoreSettings):
         description="Policy calls one worker has in flight at once (its connections to the "
         "policy server); the rest of its runs' turns wait for one.",
     )
+    POLICY_MEDIA_BY_UUID: bool = Field(
+        True,
+        description="Send an image's bytes to the policy once per run, the turns after by "
+        "its uuid alone (vLLM's multimodal cache); an image vLLM no longer holds is resent.",
+    )
     SEARCH_URL: str = Field("http://127.0.0.1:8090", description="The search adapter's URL.")
     POLICY_CONSTRAINED_DECODING: Literal["off", "actions"] = Field(
         "off",

@@ -36,6 +36,12 @@ E2E = Histogram(
     ["model_name"],
     buckets=LATENCY_BUCKETS_S,
 )
+MM_CACHE_QUERIES = Counter(
+    "vllm:mm_cache_queries", "Images looked up in the multimodal cache.", ["model_name"]
+)
+MM_CACHE_HITS = Counter(
+    "vllm:mm_cache_hits", "Images found in the multimodal cache.", ["model_name"]
+)
 INJECTED_FAULTS = Counter(
     "hypereyes_policy_sim_injected_faults_total", "Faults injected on purpose, by kind.", ["kind"]
 )

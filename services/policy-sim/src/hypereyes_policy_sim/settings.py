@@ -25,6 +25,12 @@ class SimSettings(ServiceSettings):
     SIM_MAX_MODEL_LEN: Annotated[int, Field(ge=1)] = Field(
         38_000, description="Context length: longer prompts get a 400, as from vLLM."
     )
+    SIM_MM_CACHE_MB: NonNegative = Field(
+        1024.0,
+        description="The multimodal cache: images sent with a uuid are kept (this many MB of "
+        "data URLs), so later parts may name them by uuid alone, as vLLM's processor cache "
+        "allows; 0 keeps none.",
+    )
     SIM_TTFT_MS: NonNegative = Field(0.0, description="Time to first token, before prefill.")
     SIM_PREFILL_MS_PER_1K: NonNegative = Field(0.0, description="Prefill per 1,000 prompt tokens.")
     SIM_ITL_MS: NonNegative = Field(0.0, description="Delay per output token after the first.")

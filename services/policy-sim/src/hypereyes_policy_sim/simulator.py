@@ -27,6 +27,7 @@ from hypereyes.openai_chat import (
 )
 from hypereyes_policy_sim import metrics
 from hypereyes_policy_sim.latency import timing
+from hypereyes_policy_sim.media import CacheMiss, MediaCache
 from hypereyes_policy_sim.policies import Policy, PolicyError
 from hypereyes_policy_sim.policies.heuristic import HeuristicPolicy
 from hypereyes_policy_sim.policies.script import ScriptPolicy
@@ -84,6 +85,7 @@ class Simulator:
         self._rng = random.Random(settings.SIM_SEED)
         self.model = settings.SIM_SERVED_MODEL
         self._running = 0
+        self._media = MediaCache(int(settings.SIM_MM_CACHE_MB * 1e6), self.model)
         metrics.WAITING.labels(self.model).set(0)
 
     def _draw(self, rate: float, fault: str) -> bool:
@@ -98,6 +100,10 @@ class Simulator:
             raise SimError(404, f"The model `{request.model}` does not exist.", "NotFoundError")
         if (request.n or 1) > 1:
             raise SimError(400, "n: the simulator makes one choice per request (n = 1)")
+        try:
+            self._media.resolve(request.messages)
+        except CacheMiss as exc:
+            raise SimError(400, str(exc)) from None
         try:
             prompt = prompt_tokens(request.messages)
         except ImageError as exc:
