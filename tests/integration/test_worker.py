@@ -388,7 +388,7 @@ async def test_finished_runs_export_as_chat_format_jsonl(
     )
     crops = record["messages"][3]["content"]
     assert [p["type"] for p in crops] == ["image_url", "image_url", "text"]
-    assert crops[0]["image_url"]["url"].startswith("data:image/bmp;base64,")
+    assert crops[0]["image_url"]["url"].startswith("data:image/png;base64,")
     # The same run in-process (`cli run`, no worker) writes the same conversation.
     local = tmp_path / "local.jsonl"
     ran = await asyncio.to_thread(

@@ -73,9 +73,10 @@ def test_odd_serpapi_positions_never_give_an_out_of_range_score() -> None:
 def test_a_small_jpeg_goes_upstream_as_received_and_anything_else_is_thumbnailed() -> None:
     import io
 
+    import pytest
     from PIL import Image
 
-    from hypereyes.images import decode_image
+    from hypereyes.images import ImageError, peek_image
     from hypereyes_search.backends.base import ImageQuery
 
     def encoded(size: tuple[int, int], fmt: str) -> bytes:
@@ -83,9 +84,18 @@ def test_a_small_jpeg_goes_upstream_as_received_and_anything_else_is_thumbnailed
         Image.effect_noise(size, 40).convert("RGB").save(out, format=fmt)
         return out.getvalue()
 
+    def query(data: bytes) -> ImageQuery:
+        return ImageQuery.from_bytes(data, peek_image(data))
+
     small_jpeg = encoded((800, 600), "JPEG")
-    assert ImageQuery.from_decoded(decode_image(small_jpeg), small_jpeg).jpeg == small_jpeg
+    passed = query(small_jpeg)
+    assert passed.jpeg == small_jpeg and passed.thumbnail.size == (800, 600)  # decoded lazily
     for data in (encoded((2000, 1000), "JPEG"), encoded((800, 600), "PNG")):
-        query = ImageQuery.from_decoded(decode_image(data), data)
-        assert query.jpeg != data and Image.open(io.BytesIO(query.jpeg)).format == "JPEG"
-        assert max(Image.open(io.BytesIO(query.jpeg)).size) <= 1024
+        thumbnailed = query(data)
+        assert (
+            thumbnailed.jpeg != data and Image.open(io.BytesIO(thumbnailed.jpeg)).format == "JPEG"
+        )
+        assert max(Image.open(io.BytesIO(thumbnailed.jpeg)).size) <= 1024
+        assert max(thumbnailed.thumbnail.size) <= 1024
+    with pytest.raises(ImageError, match="truncated or corrupt"):  # checked, not passed on
+        query(small_jpeg[: len(small_jpeg) // 2])

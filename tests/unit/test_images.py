@@ -167,13 +167,22 @@ def test_derived_images_are_deterministic() -> None:
     data = encode(gradient(300, 200), "PNG")
     box = [0.1, 0.1, 0.8, 0.9]
     crops = [
-        images.encode_lossless(images.crop_box(images.decode_image(data).image, box))
-        for _ in range(2)
+        images.encode_png(images.crop_box(images.decode_image(data).image, box)) for _ in range(2)
     ]
     assert crops[0] == crops[1]
     # Lossless: the policy sees the crop's exact pixels.
     decoded = Image.open(io.BytesIO(crops[0]))
     assert decoded.tobytes() == images.crop_box(images.decode_image(data).image, box).tobytes()
+
+
+@pytest.mark.parametrize("size", [(1, 1), (333, 17), (17, 333), (1000, 1000)])
+def test_the_policys_png_holds_the_exact_pixels_for_any_decoder(size: tuple[int, int]) -> None:
+    image = gradient(*size)
+    png = images.encode_png(image)
+    decoded = Image.open(io.BytesIO(png), formats=["PNG"])
+    assert decoded.format == "PNG" and decoded.mode == "RGB" and decoded.size == size
+    assert decoded.tobytes() == image.tobytes()
+    assert images.decode_image(png).plain  # our own decoder takes it as it is, too
 
 
 def _highest(band: Image.Image) -> float:

@@ -9,7 +9,7 @@ from hypereyes_orchestrator.transcript import Transcript
 def image(n: int) -> dict[str, Any]:
     return {
         "type": "image_url",
-        "image_url": {"url": f"data:image/bmp;base64,{n}"},
+        "image_url": {"url": f"data:image/png;base64,{n}"},
         "uuid": f"u{n}",
     }
 
@@ -32,7 +32,7 @@ def conversation() -> list[dict[str, Any]]:
 def sent(transcript: Transcript) -> tuple[list[dict[str, Any]], int, int]:
     body = transcript.body()
     transcript.taken(body)
-    return json.loads(body.json), body.data_images, body.uuid_images
+    return json.loads(b"".join(body.json)), body.data_images, body.uuid_images
 
 
 def test_the_first_turn_sends_the_conversation_as_it_is() -> None:

@@ -12,7 +12,14 @@ import re
 from collections.abc import Sequence
 from typing import NamedTuple
 
-from hypereyes.images import ImageError, decode_image, pixels, release_memory
+from hypereyes.images import (
+    ImageError,
+    check_jpeg,
+    decode_image,
+    peek_image,
+    pixels,
+    release_memory,
+)
 from hypereyes.protocol.actions import clean_text
 from hypereyes.protocol.prompts import follow_up
 from hypereyes_gateway import metrics
@@ -124,7 +131,12 @@ class Inputs:
         return CheckedImage(data, width * height)
 
     def _decoded_size(self, data: bytes) -> tuple[int, int]:
-        """Decode the image whole (it must be readable to the end), keep only its size."""
+        """The image's size, once it is known to decode to the end: a JPEG (most of what
+        clients send) at 1/8 scale, a third of a full decode's CPU; anything else whole."""
+        header = peek_image(data, max_pixels=self._settings.GATEWAY_MAX_IMAGE_PIXELS)
+        if header.format == "JPEG":
+            check_jpeg(data)
+            return header.width, header.height
         width, height = decode_image(
             data, max_pixels=self._settings.GATEWAY_MAX_IMAGE_PIXELS
         ).image.size

@@ -9,10 +9,12 @@ import ctypes.util
 import hashlib
 import io
 import math
+import struct
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from isal import isal_zlib
 from PIL import Image, ImageOps, _imaging
 
 #: Formats accepted from clients and search backends (GIF: first frame only).
@@ -30,6 +32,7 @@ CROP_SOURCE_MAX_PIXELS = 16_000_000
 """The most of an input image a run keeps to cut crops from (48 MB as RGB)."""
 SEARCH_THUMBNAIL_SIDE = 1024
 SEARCH_JPEG_QUALITY = 95
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def _libc() -> ctypes.CDLL | None:
@@ -96,6 +99,52 @@ def pixels(data: bytes) -> int | None:
     return width * height
 
 
+@dataclass(frozen=True)
+class ImageHeader:
+    format: str
+    width: int
+    height: int
+
+
+def peek_image(
+    data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, max_bytes: int | None = None
+) -> ImageHeader:
+    """The image's format and size from its header alone, refused as `decode_image`
+    refuses it (empty, too large, too many pixels, not an allowed format); no pixel is
+    decoded, so a truncated body is only found by decoding it."""
+    if not data:
+        raise ImageError("the image is empty (0 bytes)")
+    if max_bytes is not None and len(data) > max_bytes:
+        raise ImageError(f"the image is {len(data):,} bytes; the limit is {max_bytes:,} bytes")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data), formats=ALLOWED_FORMATS) as opened:
+                header = ImageHeader(opened.format or "unknown", *opened.size)
+    except Image.DecompressionBombError:
+        raise ImageError(f"the image has too many pixels; the limit is {max_pixels:,}") from None
+    except (OSError, SyntaxError, ValueError):
+        allowed = ", ".join(ALLOWED_FORMATS)
+        raise ImageError(f"the data is not an image in an allowed format ({allowed})") from None
+    if header.width * header.height > max_pixels:
+        raise ImageError(
+            f"the image is {header.width}×{header.height} = {header.width * header.height:,} "
+            f"pixels; the limit is {max_pixels:,}"
+        )
+    return header
+
+
+def check_jpeg(data: bytes) -> None:
+    """That all of a JPEG's data decodes, else ImageError: decoded at 1/8 scale, which
+    reads every block but skips most of the work (a third of a full decode)."""
+    try:
+        with Image.open(io.BytesIO(data), formats=["JPEG"]) as opened:
+            opened.draft("RGB", (max(1, opened.width // 8), max(1, opened.height // 8)))
+            opened.load()
+    except (OSError, SyntaxError, ValueError):
+        raise ImageError("the JPEG image is truncated or corrupt") from None
+
+
 def decode_image(
     data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, max_bytes: int | None = None
 ) -> DecodedImage:
@@ -129,7 +178,9 @@ def decode_image(
         try:
             opened.seek(0)
             plain = _plain(opened)
-            rgb = _to_rgb(ImageOps.exif_transpose(opened))
+            # In place: otherwise an image that needs no turning is copied, for nothing.
+            ImageOps.exif_transpose(opened, in_place=True)
+            rgb = _to_rgb(opened)
         except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
             raise ImageError(f"the {fmt} image is truncated or corrupt") from None
     return DecodedImage(image=rgb, format=fmt, sha256=content_hash(data), plain=plain)
@@ -241,23 +292,45 @@ def crop_source(image: Image.Image, *, max_pixels: int = CROP_SOURCE_MAX_PIXELS)
     return image.resize(size, Image.Resampling.LANCZOS)
 
 
-def encode_lossless(image: Image.Image) -> bytes:
-    """The image's exact pixels for the policy, as an uncompressed BMP.
+def encode_png(image: Image.Image) -> bytes:
+    """The image's exact pixels for the policy: an RGB PNG, unfiltered, deflated by ISA-L
+    at level 1.
 
-    The model was trained on a crop's exact pixels, so the format is lossless, and vLLM's
-    loader (Pillow) reads BMP. Measured on the demo images' crops (`images/bench`): 0.25 ms
-    to encode and 0.19 ms to decode, against PNG level 1's 7.7 and 2.8 ms and lossless
-    WebP's 4.0 and 2.2 ms, for twice PNG's bytes (3 bytes a pixel) — bytes that cross a LAN
-    once per run, as the policy client sends an image's data only until vLLM holds it.
+    The model was trained on a crop's exact pixels, so the format is lossless, and any PNG
+    decoder (vLLM's loader is Pillow) reads it. Measured on the demo images' crops: 1.0 ms
+    a crop and 125 kB, against Pillow's PNG level 1 at 6.5 ms and 89 kB (its adaptive
+    filtering is most of that) and BMP at 0.2 ms and 190 kB, whose size costs more again
+    in hashing, base64 and sending; on the benchmark's flat synthetic crops, 1.1 ms and
+    45 kB (Pillow 7.3 ms and 37 kB, BMP 750 kB).
     """
-    out = io.BytesIO()
-    image.save(out, format="BMP")
-    return out.getvalue()
+    rgb = image if image.mode == "RGB" else image.convert("RGB")
+    width, height = rgb.size
+    raw, stride = memoryview(rgb.tobytes()), 3 * width
+    # Filter type 0 (none) on every row: a zero byte before each (views: no row copied).
+    rows = b"".join(
+        piece for at in range(0, len(raw), stride) for piece in (b"\0", raw[at : at + stride])
+    )
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
+    return b"".join(
+        (
+            PNG_SIGNATURE,
+            _png_chunk(b"IHDR", header),
+            _png_chunk(b"IDAT", isal_zlib.compress(rows, 1)),
+            _png_chunk(b"IEND", b""),
+        )
+    )
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    crc = isal_zlib.crc32(data, isal_zlib.crc32(kind))
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
 
 
 def encode_jpeg(image: Image.Image, *, quality: int = SEARCH_JPEG_QUALITY) -> bytes:
     out = io.BytesIO()
-    image.convert("RGB").save(out, format="JPEG", quality=quality)
+    (image if image.mode == "RGB" else image.convert("RGB")).save(
+        out, format="JPEG", quality=quality
+    )
     return out.getvalue()
 
 

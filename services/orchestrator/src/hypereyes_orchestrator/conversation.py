@@ -15,7 +15,7 @@ from hypereyes.images import (
     content_hash,
     crop_source,
     decode_image,
-    encode_lossless,
+    encode_png,
     fit_token_budget,
 )
 from hypereyes.protocol.prompts import system_prompt
@@ -27,10 +27,10 @@ Parts = dict[str, dict[str, Any]]
 
 
 def image_part(image: Image.Image) -> dict[str, Any]:
-    """The image within the visual-token budget, as a lossless (BMP) data URL with a stable
-    `uuid` (its sha256), vLLM's key for it in its multimodal cache. CPU-heavy: call it in a
+    """The image within the visual-token budget, as a PNG data URL with a stable `uuid`
+    (its sha256), vLLM's key for it in its multimodal cache. CPU-heavy: call it in a
     thread."""
-    return _part(encode_lossless(fit_token_budget(image)), "image/bmp")
+    return _part(encode_png(fit_token_budget(image)), "image/png")
 
 
 def input_part(data: bytes, decoded: DecodedImage) -> dict[str, Any]:

@@ -21,7 +21,8 @@ Message = dict[str, Any]
 class Body:
     """The `messages` array of one request, encoded."""
 
-    json: bytes
+    json: list[bytes]
+    """The array's bytes in pieces, to be joined once with the rest of the request."""
     messages: int
     """How many of the conversation's messages it holds (the conversation only grows)."""
     fragments: list[bytes]
@@ -54,8 +55,11 @@ class Transcript:
             else:
                 fragments.append(to_json(message))
                 data += len(images)
-        json = b"[" + b",".join(fragments) + b"]"
-        return Body(json, len(fragments), fragments, data, by_uuid)
+        pieces = [b"["]
+        for fragment in fragments:
+            pieces += (fragment, b",")
+        pieces[-1] = b"]" if fragments else b"[]"
+        return Body(pieces, len(fragments), fragments, data, by_uuid)
 
     def needs_encoding(self) -> bool:
         """Whether the next body encodes an image's bytes (worth a thread)."""

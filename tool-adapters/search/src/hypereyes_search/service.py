@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from opentelemetry import trace
 
-from hypereyes.images import ImageError, decode_image
+from hypereyes.images import ImageError, peek_image
 from hypereyes.imagestore import ImageStore
 from hypereyes_search import metrics
 from hypereyes_search.api import (
@@ -163,12 +163,12 @@ class SearchService:
             raise InvalidEntry(param, str(exc)) from None
 
     def _decode(self, data: bytes) -> ImageQuery:
-        decoded = decode_image(
+        header = peek_image(
             data,
             max_pixels=self._settings.SEARCH_MAX_IMAGE_PIXELS,
             max_bytes=self._settings.SEARCH_MAX_IMAGE_BYTES,
         )
-        return ImageQuery.from_decoded(decoded, data)
+        return ImageQuery.from_bytes(data, header)
 
     def _hit(self, entry: _Prepared, cached: CachedResult, lookup_ms: float) -> EntryResult:
         metrics.CACHE_HITS.labels(entry.kind).inc()

@@ -1,11 +1,21 @@
 """What a search backend is: text and image search returning scored items."""
 
+import functools
+import sys
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from PIL import Image
 
-from hypereyes.images import DecodedImage, encode_jpeg, search_thumbnail_image
+from hypereyes.images import (
+    SEARCH_THUMBNAIL_SIDE,
+    ImageHeader,
+    check_jpeg,
+    content_hash,
+    decode_image,
+    encode_jpeg,
+    search_thumbnail_image,
+)
 from hypereyes_search.api import ErrorType, SearchItem
 
 
@@ -25,26 +35,39 @@ class BackendError(Exception):
 
 @dataclass(frozen=True)
 class ImageQuery:
-    """An image to search, already reduced to what backends need: the full-size decode is
-    dropped right after it is thumbnailed, so a batch of large images stays small."""
+    """An image to search, reduced to what backends need: the bytes that go upstream, and
+    its thumbnail, decoded when a backend first looks at it (the local index does; SerpAPI
+    only sends the bytes). A batch of large images stays small: each full-size decode is
+    dropped once it is thumbnailed."""
 
     sha256: str
     """Of the image bytes as received: the cache key."""
-    thumbnail: Image.Image
-    """RGB, long side at most 1024 px."""
     jpeg: bytes = field(repr=False)
     """What goes upstream: the thumbnail as JPEG q95, as PROTOCOL.md prescribes."""
+    source: bytes = field(repr=False)
+    """The bytes as received."""
+
+    @functools.cached_property
+    def thumbnail(self) -> Image.Image:
+        """RGB, long side at most 1024 px. CPU-heavy: read it in a worker thread."""
+        # Its size was checked against the adapter's limit when the query was made.
+        return search_thumbnail_image(decode_image(self.source, max_pixels=sys.maxsize).image)
 
     @classmethod
-    def from_decoded(cls, decoded: DecodedImage, data: bytes) -> "ImageQuery":
-        """CPU-heavy (resize, encode): call it in a worker thread.
+    def from_bytes(cls, data: bytes, header: ImageHeader) -> "ImageQuery":
+        """CPU-heavy (decode, resize, encode): call it in a worker thread. ImageError for
+        an image that does not decode.
 
         A JPEG already within 1024 px (the orchestrator sends exactly that) goes upstream
-        as received, not encoded a second time."""
-        thumbnail = search_thumbnail_image(decoded.image)
-        as_sent = decoded.format == "JPEG" and thumbnail.size == decoded.image.size
-        jpeg = data if as_sent else encode_jpeg(thumbnail)
-        return cls(sha256=decoded.sha256, thumbnail=thumbnail, jpeg=jpeg)
+        as received, checked but not decoded, nor encoded a second time."""
+        sha256 = content_hash(data)
+        if header.format == "JPEG" and max(header.width, header.height) <= SEARCH_THUMBNAIL_SIDE:
+            check_jpeg(data)
+            return cls(sha256=sha256, jpeg=data, source=data)
+        thumbnail = search_thumbnail_image(decode_image(data, max_pixels=sys.maxsize).image)
+        query = cls(sha256=sha256, jpeg=encode_jpeg(thumbnail), source=data)
+        query.__dict__["thumbnail"] = thumbnail  # decoded already: cached_property's slot
+        return query
 
 
 class Backend(Protocol):

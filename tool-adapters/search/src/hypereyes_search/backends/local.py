@@ -172,7 +172,8 @@ class LocalBackend:
         return items
 
     async def image(self, query: ImageQuery, top_k: int) -> list[SearchItem]:
-        return await asyncio.to_thread(self.search_image, query.thumbnail, top_k)
+        # In the thread: the thumbnail is decoded when first read.
+        return await asyncio.to_thread(lambda: self.search_image(query.thumbnail, top_k))
 
     def search_image(self, image: Image.Image, top_k: int) -> list[SearchItem]:
         if not self._images:
