@@ -192,14 +192,19 @@ async def _plan(
         searches.append(_Search(index, image_id, image_bytes(thumb)))
         return _Whole(image_id)
     plan = _Regions(image_id, [])
-    for number, box in enumerate(area if isinstance(area, list) else []):
+    boxes = area if isinstance(area, list) else []
+    # All at once, on the thread pool: Pillow lets go of the GIL while it encodes.
+    crops = await asyncio.gather(
+        *(asyncio.to_thread(_crop, image, box) for box in boxes[:MAX_REGIONS_PER_CALL])
+    )
+    for number, box in enumerate(boxes):
         if number >= MAX_REGIONS_PER_CALL:
             error = f"over the limit of {MAX_REGIONS_PER_CALL} regions in one call"
             plan.regions.append(
                 Region(image_id=registry.add(None), box=_normalised(box), error=error)
             )
             continue
-        crop = await asyncio.to_thread(_crop, image, box)
+        crop = crops[number]
         if isinstance(crop, str):
             plan.regions.append(
                 Region(image_id=registry.add(None), box=_normalised(box), error=crop)
