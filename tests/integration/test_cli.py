@@ -29,10 +29,19 @@ def run(argv: list[str], **kwargs: Any) -> subprocess.CompletedProcess[str]:
     )
 
 
+def _two_free_ports() -> int:
+    """A free port whose next one is free too."""
+    while not port_is_free("127.0.0.1", (port := free_port()) + 1):
+        pass
+    return port
+
+
 def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_path: Path) -> None:
-    ports = {name: free_port() for name in ("search", "policy", "worker", "gateway")}
+    ports = {name: free_port() for name in ("search", "policy", "gateway")}
+    ports["worker"] = _two_free_ports()
     out = (tmp_path / "out.txt").open("w+")
     flags = [f for name, port in ports.items() for f in (f"--{name}-port", str(port))]
+    flags += ["--workers", "2"]
     env = {k: v for k, v in os.environ.items() if k != "HYPEREYES_API_KEYS"}
     proc = subprocess.Popen(
         [*HYPEREYES, "up", *flags],
@@ -49,8 +58,12 @@ def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_pat
             what="hypereyes up to be ready",
         )
         printed = Path(out.name).read_text()
-        for name in ("search adapter", "policy simulator", "orchestrator worker", "gateway"):
+        names = ("search adapter", "policy simulator", "orchestrator worker 1", "gateway")
+        for name in names:
             assert f"{name}: http://127.0.0.1:" in printed
+        second = f"orchestrator worker 2: http://127.0.0.1:{ports['worker'] + 1}"
+        assert second in printed
+        assert httpx.get(f"http://127.0.0.1:{ports['worker'] + 1}/readyz").status_code == 200
         key = printed.split("development API key: ", 1)[1].split()[0]
         assert (ROOT / ".hypereyes/dev_api_key").read_text().strip() == key
         # The printed curl, as httpx sends it (no curl binary needed).
@@ -83,7 +96,7 @@ def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_pat
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=30) == 0
-    for freed in ports.values():  # the children are gone with it
+    for freed in [*ports.values(), ports["worker"] + 1]:  # the children are gone with it
         assert port_is_free("127.0.0.1", freed)
 
 

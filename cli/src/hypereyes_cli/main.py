@@ -11,6 +11,16 @@ from hypereyes_cli.ask import AskError, api_key, ask
 from hypereyes_cli.up import Ports, up
 
 
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="hypereyes", description="HyperEyes Serve")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -23,6 +33,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     up_parser.add_argument("--worker-port", type=int, default=defaults.worker)
     up_parser.add_argument("--gateway-port", type=int, default=defaults.gateway)
+    up_parser.add_argument(
+        "--workers",
+        type=_positive,
+        default=1,
+        help="orchestrator worker processes, on the ports from --worker-port on (default 1)",
+    )
     ask_parser = commands.add_parser("ask", help="ask the gateway about an image, live")
     ask_parser.add_argument("image", type=Path, nargs="*", help="image files (none: text only)")
     ask_parser.add_argument("question")
@@ -36,7 +52,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.command == "up":
         ports = Ports(args.search_port, args.policy_port, args.worker_port, args.gateway_port)
-        up(args.host, ports)
+        up(args.host, ports, workers=args.workers)
         return
     if args.command == "eval":
         evaluate.main(args)

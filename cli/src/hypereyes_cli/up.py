@@ -108,7 +108,9 @@ class Ports:
     gateway: int = 8080
 
 
-def up(host: str, ports: Ports) -> None:
+def up(host: str, ports: Ports, *, workers: int = 1) -> None:
+    """The stack, with `workers` orchestrator workers on the ports from `ports.worker` on
+    (each its own process: runs spread over them through the one Redis stream)."""
     search_port, policy_port = ports.search, ports.policy
     services = [
         _Service("search adapter", "hypereyes_search", search_port, "/readyz", "--search-port")
@@ -123,12 +125,15 @@ def up(host: str, ports: Ports) -> None:
         )
     services += [
         _Service(
-            "orchestrator worker",
+            "orchestrator worker" if workers == 1 else f"orchestrator worker {n + 1}",
             "hypereyes_orchestrator",
-            ports.worker,
+            ports.worker + n,
             "/readyz",
             "--worker-port",
-        ),
+        )
+        for n in range(workers)
+    ]
+    services += [
         _Service("gateway", "hypereyes_gateway", ports.gateway, "/readyz", "--gateway-port"),
     ]
     for service in services:
