@@ -29,6 +29,8 @@ class Span:
     span_id: str
     parent_id: str
     attributes: dict[str, Any]
+    start: int = 0
+    """Nanoseconds since the epoch."""
 
 
 class _Receiver(http.server.BaseHTTPRequestHandler):
@@ -49,6 +51,7 @@ class _Receiver(http.server.BaseHTTPRequestHandler):
                             span_id=span.span_id.hex(),
                             parent_id=span.parent_span_id.hex(),
                             attributes={a.key: _value(a.value) for a in span.attributes},
+                            start=span.start_time_unix_nano,
                         )
                     )
         self.send_response(200)
@@ -142,9 +145,16 @@ def test_one_ask_is_one_trace_from_the_gateway_to_the_upstream(
         "execute_tool image_search",
         "execute_tool text_search",
     ]
-    for chat in (s for s in children if s.name.startswith("chat ")):
+    chats = sorted((s for s in children if s.name.startswith("chat ")), key=lambda s: s.start)
+    for chat in chats:
         assert chat.attributes["gen_ai.operation.name"] == "chat"
         assert chat.attributes["gen_ai.usage.input_tokens"] > 0
+    # The mosaic's bytes once, then its uuid; its 2 crops' bytes once, then theirs.
+    sent = [
+        (c.attributes["hypereyes.images.data"], c.attributes["hypereyes.images.uuid"])
+        for c in chats
+    ]
+    assert sent == [(1, 0), (2, 1), (0, 3)]
     assert [s.name for s in children if s.service == "hypereyes-search"] == ["POST /v1/search"] * 2
     for upstream in (s for s in trace if s.name.startswith("serpapi ")):
         chain = ancestors(upstream, trace)

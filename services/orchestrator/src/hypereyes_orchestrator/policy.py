@@ -99,11 +99,14 @@ class PolicyClient:
                 # "Cache miss for image at index …" (with its processor cache off, a
                 # processor error). Once more with every image's bytes.
                 metrics.MEDIA_RESENDS.inc()
+                span.add_event("hypereyes.media_resent", {"hypereyes.refusal": str(exc)[:200]})
                 self._warn_resend()
                 transcript.forget()
                 body = await _body(transcript)
                 completion = await self._send(params, body)
             transcript.taken(body)
+            span.set_attribute("hypereyes.images.data", body.data_images)
+            span.set_attribute("hypereyes.images.uuid", body.uuid_images)
             span.set_attribute("gen_ai.usage.input_tokens", completion.prompt_tokens)
             span.set_attribute("gen_ai.usage.output_tokens", completion.completion_tokens)
             return completion
