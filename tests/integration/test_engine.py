@@ -18,13 +18,13 @@ import re
 
 import httpx
 import pytest
-from prometheus_client import REGISTRY
 
 from demo.mosaics import HERE, MOSAICS, Mosaic
 from hypereyes_cli.supervisor import free_port
 from hypereyes_orchestrator.api import RunOptions
 from tests.conftest import AdapterFactory
 from tests.integration.conftest import EngineFactory, SimFactory
+from tests.policy_media import images_sent, spent
 
 SEARCH_HUBBLE = (
     '<reason>more</reason><tool_call>{"name": "text_search", '
@@ -87,33 +87,19 @@ async def test_the_observation_is_byte_for_byte_the_protocols(
     assert result.messages[0]["content"].startswith("You are a multimodal intelligent assistant")
 
 
-def _images_sent() -> dict[str, float]:
-    """The images this process has sent to policies, by form, and the resent turns."""
-    counts = {
-        form: REGISTRY.get_sample_value("hypereyes_policy_images_total", {"form": form}) or 0.0
-        for form in ("data", "uuid")
-    }
-    counts["resends"] = REGISTRY.get_sample_value("hypereyes_policy_media_resends_total") or 0.0
-    return counts
-
-
-def _spent(before: dict[str, float]) -> dict[str, float]:
-    return {key: value - before[key] for key, value in _images_sent().items()}
-
-
 async def test_each_image_goes_to_the_policy_once_then_by_uuid(
     engine_for: EngineFactory, sim_app: SimFactory
 ) -> None:
     mosaic = MOSAICS[0]  # two pictures: look (2 crops), read, answer
     image = (HERE / mosaic.file).read_bytes()
     sim = await sim_app()
-    before = _images_sent()
+    before = images_sent()
     lean = await engine_for(sim).run(mosaic.question, [image])
     # Turn 1 the mosaic; turn 2 the mosaic by uuid and the 2 crops; turn 3 all 3 by uuid.
-    assert _spent(before) == {"data": 3, "uuid": 4, "resends": 0}
-    before = _images_sent()
+    assert spent(before) == {"data": 3, "uuid": 4, "resends": 0}
+    before = images_sent()
     full = await engine_for(sim, media_by_uuid=False).run(mosaic.question, [image])
-    assert _spent(before) == {"data": 1 + 3 + 3, "uuid": 0, "resends": 0}
+    assert spent(before) == {"data": 1 + 3 + 3, "uuid": 0, "resends": 0}
     assert lean.status == full.status == "completed"
     assert [(t.raw, t.prompt_tokens) for t in lean.trajectory] == [
         (t.raw, t.prompt_tokens) for t in full.trajectory
@@ -131,9 +117,9 @@ async def test_a_policy_that_lost_the_images_gets_them_again(
     image = (HERE / mosaic.file).read_bytes()
     expected = await engine_for(await sim_app()).run(mosaic.question, [image])
     forgetful = await sim_app(SIM_MM_CACHE_MB=0)
-    before = _images_sent()
+    before = images_sent()
     result = await engine_for(forgetful).run(mosaic.question, [image])
-    assert _spent(before) == {"data": 1 + 3 + 3, "uuid": 0, "resends": 2}
+    assert spent(before) == {"data": 1 + 3 + 3, "uuid": 0, "resends": 2}
     assert result.status == "completed"
     assert [t.raw for t in result.trajectory] == [t.raw for t in expected.trajectory]
 

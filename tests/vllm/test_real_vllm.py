@@ -16,7 +16,6 @@ from typing import Any
 
 import httpx
 import pytest
-from prometheus_client import REGISTRY
 
 from demo.mosaics import HERE, MOSAICS
 from hypereyes.protocol.observations import PROFILES
@@ -26,6 +25,7 @@ from hypereyes_orchestrator.engine import Engine
 from hypereyes_orchestrator.policy import PolicyClient
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_search.client import SearchClient
+from tests.policy_media import images_sent, spent
 from tests.procs import start_search_adapter
 from tests.stack import stack
 
@@ -158,20 +158,6 @@ async def test_a_run_completes_against_real_vllm_and_its_counts_are_vllms(
     user = result.messages[1]["content"]
     assert user[0]["image_url"]["url"].startswith("data:image/jpeg;base64,")
     assert len(user[0]["uuid"]) == 64
-
-
-def images_sent() -> dict[str, float]:
-    """The images this process sent to the policy, by form, and the turns resent."""
-    counts = {
-        form: REGISTRY.get_sample_value("hypereyes_policy_images_total", {"form": form}) or 0.0
-        for form in ("data", "uuid")
-    }
-    counts["resends"] = REGISTRY.get_sample_value("hypereyes_policy_media_resends_total") or 0.0
-    return counts
-
-
-def spent(before: dict[str, float]) -> dict[str, float]:
-    return {key: value - before[key] for key, value in images_sent().items()}
 
 
 def images_per_turn(result: RunResult) -> list[int]:

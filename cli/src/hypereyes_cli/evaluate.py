@@ -56,7 +56,7 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     run.add_argument("--out", type=Path, required=True, help="results JSONL (resumed if there)")
     run.add_argument("--base-url", default=os.environ.get("HYPEREYES_URL", "http://127.0.0.1:8080"))
     run.add_argument("--api-key", help="default: HYPEREYES_API_KEY, or `hypereyes up`'s key")
-    run.add_argument("--concurrency", type=_positive, default=8, help="items asked at once")
+    run.add_argument("--concurrency", type=positive, default=8, help="items asked at once")
     run.add_argument(
         "--budget",
         choices=list(get_args(BudgetName)),
@@ -69,7 +69,7 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     run.add_argument("--temperature", type=float, default=0.0)
     run.add_argument("--seed", type=int)
     run.add_argument("--timeout", type=float, default=600.0, help="seconds per item")
-    run.add_argument("--limit", type=_positive, help="only the first N items")
+    run.add_argument("--limit", type=positive, help="only the first N items")
     cache = run.add_mutually_exclusive_group()
     cache.add_argument("--record", action="store_true", help="keep every search for --replay")
     cache.add_argument(
@@ -80,7 +80,7 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     judge = verbs.add_parser("judge", help="judge a results file again, in place")
     judge.add_argument("results", type=Path)
     _judge_arguments(judge)
-    judge.add_argument("--concurrency", type=_positive, default=8, help="items judged at once")
+    judge.add_argument("--concurrency", type=positive, default=8, help="items judged at once")
     report = verbs.add_parser("report", help="tables and plots of a results file")
     report.add_argument("results", type=Path)
     report.add_argument("--compare", type=Path, help="another results file, side by side")
@@ -88,7 +88,8 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     report.add_argument("--html", type=Path, help="default: RESULTS with .html")
 
 
-def _positive(text: str) -> int:
+def positive(text: str) -> int:
+    """An argparse type: a whole number of at least 1."""
     try:
         value = int(text)
     except ValueError:

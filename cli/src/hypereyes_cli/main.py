@@ -11,16 +11,6 @@ from hypereyes_cli.ask import AskError, api_key, ask
 from hypereyes_cli.up import Ports, up
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
-    return value
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="hypereyes", description="HyperEyes Serve")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -35,7 +25,7 @@ def main(argv: list[str] | None = None) -> None:
     up_parser.add_argument("--gateway-port", type=int, default=defaults.gateway)
     up_parser.add_argument(
         "--workers",
-        type=_positive,
+        type=evaluate.positive,
         default=1,
         help="orchestrator worker processes, on the ports from --worker-port on (default 1)",
     )

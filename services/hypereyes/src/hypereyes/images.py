@@ -112,26 +112,8 @@ def peek_image(
     """The image's format and size from its header alone, refused as `decode_image`
     refuses it (empty, too large, too many pixels, not an allowed format); no pixel is
     decoded, so a truncated body is only found by decoding it."""
-    if not data:
-        raise ImageError("the image is empty (0 bytes)")
-    if max_bytes is not None and len(data) > max_bytes:
-        raise ImageError(f"the image is {len(data):,} bytes; the limit is {max_bytes:,} bytes")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            with Image.open(io.BytesIO(data), formats=ALLOWED_FORMATS) as opened:
-                header = ImageHeader(opened.format or "unknown", *opened.size)
-    except Image.DecompressionBombError:
-        raise ImageError(f"the image has too many pixels; the limit is {max_pixels:,}") from None
-    except (OSError, SyntaxError, ValueError):
-        allowed = ", ".join(ALLOWED_FORMATS)
-        raise ImageError(f"the data is not an image in an allowed format ({allowed})") from None
-    if header.width * header.height > max_pixels:
-        raise ImageError(
-            f"the image is {header.width}×{header.height} = {header.width * header.height:,} "
-            f"pixels; the limit is {max_pixels:,}"
-        )
-    return header
+    with _open(data, max_pixels=max_pixels, max_bytes=max_bytes) as opened:
+        return ImageHeader(opened.format or "unknown", *opened.size)
 
 
 def check_jpeg(data: bytes) -> None:
@@ -153,6 +135,22 @@ def decode_image(
     The pixel count is checked from the header before any pixel is decoded, so a
     decompression bomb costs nothing.
     """
+    with _open(data, max_pixels=max_pixels, max_bytes=max_bytes) as opened:
+        fmt = opened.format or "unknown"
+        try:
+            opened.seek(0)
+            plain = _plain(opened)
+            # In place: otherwise an image that needs no turning is copied, for nothing.
+            ImageOps.exif_transpose(opened, in_place=True)
+            rgb = _to_rgb(opened)
+        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
+            raise ImageError(f"the {fmt} image is truncated or corrupt") from None
+    return DecodedImage(image=rgb, format=fmt, sha256=content_hash(data), plain=plain)
+
+
+def _open(data: bytes, *, max_pixels: int, max_bytes: int | None) -> Image.Image:
+    """The image opened, its header read and no pixel decoded; ImageError for one that is
+    empty, too large, has too many pixels or is not in an allowed format."""
     if not data:
         raise ImageError("the image is empty (0 bytes)")
     if max_bytes is not None and len(data) > max_bytes:
@@ -167,23 +165,14 @@ def decode_image(
     except (OSError, SyntaxError, ValueError):
         allowed = ", ".join(ALLOWED_FORMATS)
         raise ImageError(f"the data is not an image in an allowed format ({allowed})") from None
-    with opened:
-        fmt = opened.format or "unknown"
-        width, height = opened.size
-        if width * height > max_pixels:
-            raise ImageError(
-                f"the image is {width}×{height} = {width * height:,} pixels; "
-                f"the limit is {max_pixels:,}"
-            )
-        try:
-            opened.seek(0)
-            plain = _plain(opened)
-            # In place: otherwise an image that needs no turning is copied, for nothing.
-            ImageOps.exif_transpose(opened, in_place=True)
-            rgb = _to_rgb(opened)
-        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
-            raise ImageError(f"the {fmt} image is truncated or corrupt") from None
-    return DecodedImage(image=rgb, format=fmt, sha256=content_hash(data), plain=plain)
+    width, height = opened.size
+    if width * height > max_pixels:
+        opened.close()
+        raise ImageError(
+            f"the image is {width}×{height} = {width * height:,} pixels; "
+            f"the limit is {max_pixels:,}"
+        )
+    return opened
 
 
 def _plain(image: Image.Image) -> bool:
