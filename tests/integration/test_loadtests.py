@@ -3,6 +3,7 @@ requests get their 4xx, dropped streams resume with nothing missing or twice, wh
 records lands in a real Prometheus under the names the load-test dashboard queries, a
 broken SLO fails the run, and ramp reports each stage and the knee."""
 
+import dataclasses
 import json
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,11 +22,19 @@ from tests.unit.test_dashboards import K6_METRICS, K6_ON_TROUBLE
 ROOT = Path(__file__).parents[2]
 
 
+TURN_MS = 100
+"""policy-sim's time per turn here: a run lasts 300 ms or more, so a stream dropped 100 ms
+in (the fast profile's drop) is mid-run on any machine; with no latency at all a run can
+end first (60–100 ms on this one), and then there is nothing to resume."""
+
+
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Stack, str, Path]]:
-    """The stack (fast profile, one worker), its Prometheus, the images' manifest."""
+    """The stack (the fast profile with a 100-ms turn, one worker), its Prometheus, the
+    images' manifest."""
     manifest = build(tmp_path_factory.mktemp("images"), 16)
-    with local_stack(FAST, workers=1, keys=8) as stack, prometheus(stack.ports) as prom:
+    profile = dataclasses.replace(FAST, policy={"SIM_TTFT_MS": str(TURN_MS)})
+    with local_stack(profile, workers=1, keys=8) as stack, prometheus(stack.ports) as prom:
         yield stack, prom.url, manifest
 
 
@@ -54,7 +63,7 @@ def test_every_script_passes_smoke_and_lands_in_prometheus(
 ) -> None:
     for script in SCRIPTS:
         # The fast profile drops 100 ms in: after the gateway names the run (tens of ms,
-        # even on a loaded machine), before it ends (hundreds).
+        # even on a loaded machine), before it ends (3 turns of TURN_MS).
         argv = ("--script", script, "--bad-share", "0.5")
         code, summary = k6(loaded, tmp_path, *argv)
         assert code == 0, (script, (tmp_path / f"{script}-smoke.md").read_text())
