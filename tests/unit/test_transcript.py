@@ -32,7 +32,7 @@ def conversation() -> list[dict[str, Any]]:
 def sent(transcript: Transcript) -> tuple[list[dict[str, Any]], int, int]:
     body = transcript.body()
     transcript.taken(body)
-    return json.loads(b"".join(body.json)), body.data_images, body.uuid_images
+    return json.loads(b"".join(body.pieces())), body.data_images, body.uuid_images
 
 
 def test_the_first_turn_sends_the_conversation_as_it_is() -> None:

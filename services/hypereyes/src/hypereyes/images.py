@@ -10,6 +10,7 @@ import hashlib
 import io
 import math
 import struct
+import sys
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -90,13 +91,10 @@ def pixels(data: bytes) -> int | None:
     """The image's pixel count, read from its header alone (None: not an allowed image;
     `decode_image` says why). Costs no decoding, whatever the size."""
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            with Image.open(io.BytesIO(data), formats=ALLOWED_FORMATS) as opened:
-                width, height = opened.size
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
+        header = peek_image(data, max_pixels=sys.maxsize)
+    except ImageError:
         return None
-    return width * height
+    return header.width * header.height
 
 
 @dataclass(frozen=True)

@@ -74,7 +74,7 @@ class _Run:
         self.profile = obs.PROFILES[state.options.profile]
         self.parts: Parts = {}
         self.messages: list[dict[str, Any]] = []
-        self.transcript = Transcript(self.messages)
+        self.transcript: Transcript  # with the messages, once restored
         self.began = time.monotonic()
         self.status: RunStatus = "budget_exhausted"
         self.answer: str | None = None

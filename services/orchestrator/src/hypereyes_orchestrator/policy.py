@@ -129,7 +129,7 @@ class PolicyClient:
 
     async def _send(self, params: bytes, body: Body) -> Completion:
         """The request, retried on what may pass (429, 5xx, timeouts, connection errors)."""
-        content = b"".join((b'{"messages":', *body.json, b",", params, b"}"))
+        content = b"".join((b'{"messages":', *body.pieces(), b",", params, b"}"))
         metrics.POLICY_REQUEST_BYTES.observe(len(content))
         retrying = AsyncRetrying(
             stop=stop_after_attempt(self._settings.POLICY_MAX_RETRIES + 1),

@@ -21,15 +21,20 @@ Message = dict[str, Any]
 class Body:
     """The `messages` array of one request, encoded."""
 
-    json: list[bytes]
-    """The array's bytes in pieces, to be joined once with the rest of the request."""
-    messages: int
-    """How many of the conversation's messages it holds (the conversation only grows)."""
     fragments: list[bytes]
+    """Each message's JSON, in order: as many as the conversation held (it only grows)."""
     data_images: int
     """Images sent with their bytes."""
     uuid_images: int
     """Images named by uuid alone."""
+
+    def pieces(self) -> list[bytes]:
+        """The array in pieces, to be joined once with the rest of the request."""
+        pieces = [b"["]
+        for fragment in self.fragments:
+            pieces += (fragment, b",")
+        pieces[-1] = b"]" if self.fragments else b"[]"
+        return pieces
 
 
 class Transcript:
@@ -47,30 +52,31 @@ class Transcript:
         fragments: list[bytes] = []
         data = by_uuid = 0
         for index, message in enumerate(self.messages):
-            images = _images(message)
-            if index < len(self._kept) and not self._resend:
-                fragments.append(self._kept[index])
-                by_uuid += len(images) if self._by_uuid else 0
-                data += 0 if self._by_uuid else len(images)
-            else:
+            images = len(_images(message))
+            if index >= self._first_unkept():
                 fragments.append(to_json(message))
-                data += len(images)
-        pieces = [b"["]
-        for fragment in fragments:
-            pieces += (fragment, b",")
-        pieces[-1] = b"]" if fragments else b"[]"
-        return Body(pieces, len(fragments), fragments, data, by_uuid)
+                data += images
+                continue
+            fragments.append(self._kept[index])
+            if self._by_uuid:
+                by_uuid += images
+            else:
+                data += images
+        return Body(fragments, data, by_uuid)
 
     def needs_encoding(self) -> bool:
         """Whether the next body encodes an image's bytes (worth a thread)."""
-        first = 0 if self._resend else len(self._kept)
-        return any(_images(message) for message in self.messages[first:])
+        return any(_images(message) for message in self.messages[self._first_unkept() :])
+
+    def _first_unkept(self) -> int:
+        """The first message the next body sends in full."""
+        return 0 if self._resend else len(self._kept)
 
     def taken(self, body: Body) -> None:
         """The policy took `body`: it holds every image in it."""
         self._resend = False
         for message, fragment in zip(
-            self.messages[len(self._kept) : body.messages],
+            self.messages[len(self._kept) : len(body.fragments)],
             body.fragments[len(self._kept) :],
             strict=True,
         ):
