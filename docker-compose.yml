@@ -1,4 +1,4 @@
-# HyperEyes Serve on one machine: the gateway, two orchestrator workers, the search
+# HyperEyes Serve on one machine: the gateway, orchestrator workers (two), the search
 # adapter, a policy server, Redis, and Prometheus, Grafana, the OpenTelemetry collector
 # and Jaeger to watch them.
 #
@@ -60,6 +60,8 @@ services:
       LOG_LEVEL: ${LOG_LEVEL:-info}
       # sha256 hex digests of the accepted keys: printf %s "$KEY" | sha256sum
       HYPEREYES_API_KEYS: ${HYPEREYES_API_KEYS:?set HYPEREYES_API_KEYS in .env (see .env.example)}
+      # Processes on the one port, one per core of its cpus limit; its /metrics sums them.
+      GATEWAY_WORKERS: ${GATEWAY_WORKERS:-1}
     ports:
       - ${BIND_ADDRESS:-127.0.0.1}:8080:8080
     healthcheck:
@@ -100,7 +102,8 @@ services:
       POLICY_MODEL: ${POLICY_MODEL:-hypereyes-policy-sim}
       SEARCH_URL: http://search-adapter:8090
       ORCH_CONCURRENCY: ${ORCH_CONCURRENCY:-32}
-    # /healthz, /readyz and /metrics; not published (two replicas), Prometheus scrapes it here.
+    # /healthz, /readyz and /metrics; not published (several replicas), Prometheus finds
+    # each replica by DNS and scrapes it here.
     expose:
       - "8091"
     # Runs are drained for ORCH_DRAIN_TIMEOUT_S (30 s) on SIGTERM before they are handed on.
@@ -127,7 +130,7 @@ services:
       otel-collector:
         condition: service_started
     deploy:
-      replicas: 2
+      replicas: ${ORCHESTRATOR_REPLICAS:-2}
       resources:
         limits:
           cpus: "2"

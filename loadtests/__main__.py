@@ -45,6 +45,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         "--run-timeout-s", type=float, help="the asks' options.timeout_s (300): their deadline"
     )
     parser.add_argument("--workers", type=int, default=2, help="orchestrator workers")
+    parser.add_argument("--gateway-workers", type=int, default=1, help="gateway processes")
     parser.add_argument(
         "--mosaics", type=int, help="distinct mosaics, asked about in turn (1000; smoke: 16)"
     )
@@ -163,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"loading {base_url}", flush=True)
         else:
             print(f"starting the stack: profile {profile.name} ({profile.description})", flush=True)
-            stack = scope.enter_context(local_stack(profile, workers=args.workers))
+            stack = scope.enter_context(
+                local_stack(profile, workers=args.workers, gateway_workers=args.gateway_workers)
+            )
             base_url, keys = stack.gateway, stack.keys
         prom = scope.enter_context(recording(args, stack))
         for script in chosen:

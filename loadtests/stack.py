@@ -1,7 +1,7 @@
 """The whole stack as it would be deployed, on this machine, for a load test: Redis, the
 fake SerpAPI with a profile's upstream latencies, the search adapter on the SerpAPI
 backend, policy-sim with the profile's model latencies, N orchestrator workers and the
-gateway, with API keys made for the test."""
+gateway (as M processes), with API keys made for the test."""
 
 import contextlib
 import hashlib
@@ -49,7 +49,9 @@ def _keys(count: int, folder: Path) -> tuple[list[str], Path]:
 
 
 @contextlib.contextmanager
-def local_stack(profile: Profile, *, workers: int = 2, keys: int = 256) -> Iterator[Stack]:
+def local_stack(
+    profile: Profile, *, workers: int = 2, gateway_workers: int = 1, keys: int = 256
+) -> Iterator[Stack]:
     """Every process of the stack, started and healthy; stopped in reverse on exit.
     Many keys, so that the per-key limits (60 asks a minute, 8 runs at once) hold the
     traffic of many users, as in production, not of one."""
@@ -89,7 +91,13 @@ def local_stack(profile: Profile, *, workers: int = 2, keys: int = 256) -> Itera
             stack.gateway = keep(
                 "gateway",
                 "gateway",
-                start_gateway({"REDIS_URL": redis_url, "HYPEREYES_API_KEYS_FILE": str(digests)}),
+                start_gateway(
+                    {
+                        "REDIS_URL": redis_url,
+                        "HYPEREYES_API_KEYS_FILE": str(digests),
+                        "GATEWAY_WORKERS": str(gateway_workers),
+                    }
+                ),
             )
             yield stack
         finally:

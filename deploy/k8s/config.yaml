@@ -19,6 +19,9 @@ data:
   POLICY_MODEL: hypereyes-30b
   LOG_LEVEL: info
   ORCH_CONCURRENCY: "32"
+  # Gateway processes per pod, one per core of its cpu limit (gateway.yaml: 1); the
+  # autoscaler adds pods.
+  GATEWAY_WORKERS: "1"
   # Traces: add an OpenTelemetry collector (deploy/otel/collector.yaml is its config) and
   # name it here, e.g. OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector.observability:4318
 ---

@@ -41,7 +41,7 @@ def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_pat
     ports["worker"] = _two_free_ports()
     out = (tmp_path / "out.txt").open("w+")
     flags = [f for name, port in ports.items() for f in (f"--{name}-port", str(port))]
-    flags += ["--workers", "2"]
+    flags += ["--workers", "2", "--gateway-workers", "2"]
     env = {k: v for k, v in os.environ.items() if k != "HYPEREYES_API_KEYS"}
     proc = subprocess.Popen(
         [*HYPEREYES, "up", *flags],
@@ -58,11 +58,12 @@ def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_pat
             what="hypereyes up to be ready",
         )
         printed = Path(out.name).read_text()
-        names = ("search adapter", "policy simulator", "orchestrator worker 1", "gateway")
+        names = ("search adapter", "policy simulator", "orchestrator worker 1")
         for name in names:
             assert f"{name}: http://127.0.0.1:" in printed
         second = f"orchestrator worker 2: http://127.0.0.1:{ports['worker'] + 1}"
         assert second in printed
+        assert f"gateway (2 processes): {gateway} (log: " in printed
         assert httpx.get(f"http://127.0.0.1:{ports['worker'] + 1}/readyz").status_code == 200
         key = printed.split("development API key: ", 1)[1].split()[0]
         assert (ROOT / ".hypereyes/dev_api_key").read_text().strip() == key

@@ -434,8 +434,9 @@ def test_every_service_restarts_has_limits_and_ours_have_health_checks() -> None
         liveness = args.get("HEALTH", "/healthz")
         assert serves(ours.app_module, liveness), f"{name} serves no {liveness}"
     orchestrator = _services()["orchestrator"]
-    assert orchestrator["deploy"]["replicas"] == 2
-    assert "ports" not in orchestrator, "two replicas cannot publish one host port"
+    replicas = _interpolate(str(orchestrator["deploy"]["replicas"]), _example_env())
+    assert replicas == _example_env()["ORCHESTRATOR_REPLICAS"] == "2"
+    assert "ports" not in orchestrator, "replicas cannot publish one host port"
 
 
 def test_vllm_runs_the_shared_serve_script_on_a_gpu() -> None:

@@ -29,6 +29,12 @@ def main(argv: list[str] | None = None) -> None:
         default=1,
         help="orchestrator worker processes, on the ports from --worker-port on (default 1)",
     )
+    up_parser.add_argument(
+        "--gateway-workers",
+        type=evaluate.positive,
+        default=1,
+        help="gateway processes, all on --gateway-port (default 1)",
+    )
     ask_parser = commands.add_parser("ask", help="ask the gateway about an image, live")
     ask_parser.add_argument("image", type=Path, nargs="*", help="image files (none: text only)")
     ask_parser.add_argument("question")
@@ -42,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.command == "up":
         ports = Ports(args.search_port, args.policy_port, args.worker_port, args.gateway_port)
-        up(args.host, ports, workers=args.workers)
+        up(args.host, ports, workers=args.workers, gateway_workers=args.gateway_workers)
         return
     if args.command == "eval":
         evaluate.main(args)

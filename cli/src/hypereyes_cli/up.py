@@ -2,7 +2,7 @@
 
 Redis (REDIS_URL, else one on 6379, else a private one), the search adapter (the local
 demo corpus unless a SerpAPI key is set), policy-sim unless POLICY_URL names a real vLLM,
-one orchestrator worker and the gateway, as child processes; each is waited on until it
+orchestrator workers and the gateway, as child processes; each is waited on until it
 is healthy. A development API key is made once (`.hypereyes/dev_api_key`) unless
 HYPEREYES_API_KEYS is set. Ctrl-C stops everything.
 """
@@ -83,13 +83,15 @@ class _Service:
     port: int
     ready_path: str
     port_flag: str
+    env: tuple[tuple[str, str], ...] = ()
+    """Its own settings, on top of those every service gets."""
 
 
 def _start(service: _Service, host: str, env: dict[str, str]) -> Process:
     proc = Process(
         service.name,
         [sys.executable, "-m", service.module, "--host", host, "--port", str(service.port)],
-        env=env,
+        env=env | dict(service.env),
     )
     try:
         proc.wait_healthy(f"http://{host}:{service.port}{service.ready_path}", timeout_s=60)
@@ -108,9 +110,10 @@ class Ports:
     gateway: int = 8080
 
 
-def up(host: str, ports: Ports, *, workers: int = 1) -> None:
+def up(host: str, ports: Ports, *, workers: int = 1, gateway_workers: int = 1) -> None:
     """The stack, with `workers` orchestrator workers on the ports from `ports.worker` on
-    (each its own process: runs spread over them through the one Redis stream)."""
+    (each its own process: runs spread over them through the one Redis stream) and
+    `gateway_workers` gateway processes on `ports.gateway`."""
     search_port, policy_port = ports.search, ports.policy
     services = [
         _Service("search adapter", "hypereyes_search", search_port, "/readyz", "--search-port")
@@ -134,7 +137,14 @@ def up(host: str, ports: Ports, *, workers: int = 1) -> None:
         for n in range(workers)
     ]
     services += [
-        _Service("gateway", "hypereyes_gateway", ports.gateway, "/readyz", "--gateway-port"),
+        _Service(
+            "gateway" if gateway_workers == 1 else f"gateway ({gateway_workers} processes)",
+            "hypereyes_gateway",
+            ports.gateway,
+            "/readyz",
+            "--gateway-port",
+            env=(("GATEWAY_WORKERS", str(gateway_workers)),),
+        ),
     ]
     for service in services:
         if not port_is_free(host, service.port):

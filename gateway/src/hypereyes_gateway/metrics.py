@@ -19,7 +19,11 @@ REJECTED = Counter(
     ["reason"],
 )
 RUNS = Counter("hypereyes_gateway_runs_submitted_total", "Runs queued, by entry point.", ["api"])
-STREAMS = Gauge("hypereyes_gateway_streams_active", "Server-Sent Event streams open.")
+STREAMS = Gauge(
+    "hypereyes_gateway_streams_active",
+    "Server-Sent Event streams open.",
+    multiprocess_mode="livesum",  # the gateway's, however many processes it runs as
+)
 FETCH = Histogram(
     "hypereyes_gateway_image_fetch_seconds",
     "Fetching one image URL, redirects included.",

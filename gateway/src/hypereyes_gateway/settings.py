@@ -12,6 +12,12 @@ Positive = Annotated[int, Field(ge=1)]
 
 class GatewaySettings(RunStoreSettings):
     PORT: Annotated[int, Field(ge=1, le=65535)] = 8080
+    GATEWAY_WORKERS: Annotated[int, Field(ge=1, le=64)] = Field(
+        1,
+        description="Processes serving the gateway's port (uvicorn's workers; the kernel "
+        "spreads connections over them): one per core the gateway may use. Every limit is "
+        "kept in Redis, so they hold across processes as across replicas.",
+    )
     REDIS_MAX_CONNECTIONS: Annotated[int, Field(ge=2)] = Field(
         16,
         description="Connections in the gateway's Redis pool: every client it serves shares "

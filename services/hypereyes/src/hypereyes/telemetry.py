@@ -8,8 +8,9 @@ from opentelemetry.exporter.otlp.proto.http.trace_exporter import OTLPSpanExport
 from opentelemetry.sdk.resources import SERVICE_NAME, Resource
 from opentelemetry.sdk.trace import SpanProcessor, TracerProvider
 from opentelemetry.sdk.trace.export import BatchSpanProcessor
-from prometheus_client import CONTENT_TYPE_LATEST, REGISTRY, CollectorRegistry, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from hypereyes import multiprocess
 from hypereyes.settings import ServiceSettings
 
 #: Shared histogram buckets (seconds) for request and upstream latencies.
@@ -58,8 +59,10 @@ def setup_tracing(
     return provider
 
 
-def mount_metrics(app: FastAPI, registry: CollectorRegistry = REGISTRY) -> None:
-    """Serve `registry` in Prometheus text format at `GET /metrics`."""
+def mount_metrics(app: FastAPI) -> None:
+    """Serve the process's metrics (or, run as several processes, the service's) in
+    Prometheus text format at `GET /metrics`."""
+    registry = multiprocess.registry()
 
     @app.get("/metrics", include_in_schema=False)
     def metrics() -> Response:

@@ -4,9 +4,9 @@ The worker executes runs from Redis; its HTTP port serves `/healthz`, `/readyz` 
 `/metrics`. One-shot runs and the SFT export: `python -m hypereyes_orchestrator.cli`.
 """
 
-from hypereyes.serving import serve
+from hypereyes.serving import Service
 from hypereyes_orchestrator.app import create_app
 from hypereyes_orchestrator.settings import OrchestratorSettings
 
 if __name__ == "__main__":
-    serve("hypereyes_orchestrator", OrchestratorSettings, create_app)
+    Service("hypereyes_orchestrator", OrchestratorSettings, create_app).serve()

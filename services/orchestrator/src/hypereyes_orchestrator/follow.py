@@ -42,7 +42,11 @@ TEND_S = 0.1
 
 
 # In the process that follows (a gateway replica): its /metrics.
-FOLLOWED = Gauge("hypereyes_follow_runs", "Runs this process follows (their channels subscribed).")
+FOLLOWED = Gauge(
+    "hypereyes_follow_runs",
+    "Runs this process follows (their channels subscribed); a gateway's processes summed.",
+    multiprocess_mode="livesum",
+)
 CUT_OFF = Counter(
     "hypereyes_follow_cut_off_total", "Followers cut off for reading too slowly for their buffer."
 )
