@@ -14,6 +14,7 @@ Process-level, where processes or sockets matter:
 """
 
 import asyncio
+import gc
 import re
 
 import httpx
@@ -21,7 +22,9 @@ import pytest
 
 from demo.mosaics import HERE, MOSAICS, Mosaic
 from hypereyes_cli.supervisor import free_port
+from hypereyes_orchestrator import events
 from hypereyes_orchestrator.api import RunOptions
+from hypereyes_orchestrator.engine import RunAbandoned, RunHooks
 from tests.conftest import AdapterFactory
 from tests.integration.conftest import EngineFactory, SimFactory
 from tests.policy_media import images_sent, spent
@@ -275,3 +278,34 @@ async def test_a_region_whose_search_fails_is_said_and_the_others_are_searched(
     assert observation.startswith("<tool_response>裁剪成功: img_1, img_2")
     assert f"[ {failed[0].target} 图像搜索结果]: \n搜索失败: " in observation
     assert f"[ {found[0].target} 图像搜索结果]: \n1. " in observation
+
+
+async def test_a_run_lost_while_its_worker_task_is_cancelled_leaves_no_unread_error(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    """A worker woken from a pause: at once, its heartbeat cancels the run's task (the run
+    was taken over) and the run's next write is refused (RunAbandoned). The loop's error
+    is read, not left for asyncio's "Task exception was never retrieved" (logged as ERROR
+    for every run taken from a paused worker, before)."""
+    unread: list[dict[str, object]] = []
+    loop = asyncio.get_running_loop()
+    loop.set_exception_handler(lambda _, context: unread.append(context))
+    engine = engine_for(await sim_app([SEARCH_HUBBLE, "<reason>r</reason><answer>A</answer>"]))
+    outer: list[asyncio.Task[object]] = []  # the worker's task for the run
+
+    class Fenced(RunHooks):
+        async def event(self, event: events.Event) -> None:
+            if isinstance(event, events.ToolStarted):
+                outer[0].cancel()  # the heartbeat's cancel …
+                raise RunAbandoned("another worker took the run over")  # … and the write's
+
+    try:
+        outer.append(asyncio.create_task(engine.run("Q?", [], hooks=Fenced())))
+        with pytest.raises((asyncio.CancelledError, RunAbandoned)):
+            await outer[0]
+        outer.clear()
+        gc.collect()
+        await asyncio.sleep(0)  # the loop reports unretrieved exceptions from a callback
+    finally:
+        loop.set_exception_handler(None)
+    assert not [c for c in unread if "never retrieved" in str(c.get("message"))], unread

@@ -166,6 +166,10 @@ class Engine:
     async def _until_cancelled(run: _Run, loop: Coroutine[Any, Any, None]) -> None:
         """Run the loop until it ends or `run.cancel` is set, whichever comes first."""
         work = asyncio.ensure_future(loop)
+        # Its exception is read whatever ends this task: raised below, or dropped when this
+        # task was cancelled just as the loop failed (a worker that lost the run, woken
+        # from a pause) — never left for asyncio's "Task exception was never retrieved".
+        work.add_done_callback(_read_exception)
         stop = asyncio.ensure_future(run.cancel.wait())
         try:
             await asyncio.wait({work, stop}, return_when=asyncio.FIRST_COMPLETED)
@@ -305,6 +309,11 @@ class Engine:
             run_s=run.elapsed(),
             messages=run.messages,
         )
+
+
+def _read_exception(task: "asyncio.Future[None]") -> None:
+    if not task.cancelled():
+        task.exception()
 
 
 def _model_output(index: int, completion: Completion, turn: Turn) -> events.ModelOutput:
