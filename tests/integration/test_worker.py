@@ -4,8 +4,10 @@ driven through `hypereyes_orchestrator.client`."""
 
 import asyncio
 import base64
+import functools
 import json
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
@@ -331,13 +333,132 @@ async def test_a_worker_that_lost_its_run_stops_and_the_run_is_finished_once(
     metrics = httpx.get(f"{url}/metrics").text
     assert "hypereyes_runs_abandoned_total 1.0" in metrics
     assert "hypereyes_runs_reclaimed_total 1.0" in metrics
+    assert 'hypereyes_worker_fenced_writes_total{write="renew"} 1.0' in metrics
+
+
+def script_sim(ttft_ms: int, runs: dict[str, list[str]], folder: Path) -> str:
+    """policy-sim replaying `runs` (question → turns), each turn taking `ttft_ms`."""
+    script = folder / "script.jsonl"
+    script.write_text(
+        "".join(json.dumps({"question": q, "turns": t}) + "\n" for q, t in runs.items())
+    )
+    env = {"SIM_POLICY": "script", "SIM_SCRIPT": str(script), "SIM_TTFT_MS": str(ttft_ms)}
+    return f"{start_policy_sim(env)[1]}/v1"
+
+
+async def owner(redis_async: Redis, run_id: str) -> str | None:
+    value = await redis_async.hget(run_key(run_id), "owner")
+    return value.decode() if isinstance(value, bytes) else None
+
+
+async def owned_by_other(redis_async: Redis, run_id: str, than: str | None) -> bool:
+    return await owner(redis_async, run_id) not in (None, than)
+
+
+async def test_a_paused_workers_runs_go_on_and_its_pauses_count_against_no_run(
+    client: OrchestratorClient, redis_async: Redis, workers: WorkerFactory, tmp_path: Path
+) -> None:
+    """Paused past the visibility timeout, twice, in the same turn: each time the run is
+    taken over (a strike), and each time the worker it was taken from, woken, finds it
+    gone, writes nothing more into it, and takes the strike back. With two attempts
+    allowed, the run would otherwise fail at the second take-over."""
+    sim = script_sim(6000, {"Q?": ["<reason>Known.</reason><answer>A</answer>"]}, tmp_path)
+    first, first_url = workers(sim, ORCH_MAX_ATTEMPTS=2)
+    run_id = await client.submit("Q?", [])
+    await eventually(
+        lambda: owned_by_other(redis_async, run_id, None), timeout_s=30, what="the run started"
+    )
+    paused_owner = await owner(redis_async, run_id)
+    second, second_url = workers(sim, ORCH_MAX_ATTEMPTS=2)
+    for paused, paused_url in ((first, first_url), (second, second_url)):
+        os.kill(paused.popen.pid, signal.SIGSTOP)
+        try:
+            await eventually(
+                functools.partial(owned_by_other, redis_async, run_id, paused_owner),
+                timeout_s=30,
+                what="the paused worker's run taken over",
+            )
+            paused_owner = await owner(redis_async, run_id)
+        finally:
+            os.kill(paused.popen.pid, signal.SIGCONT)
+        await eventually(
+            functools.partial(refunded, paused_url), timeout_s=30, what="the woken worker's refund"
+        )
+    result = await client.wait(run_id)
+    assert result.status == "completed" and result.answer == "A", result.error
+    assert (await client.get(run_id)).attempts == 3
+    for url in (first_url, second_url):
+        metrics = httpx.get(f"{url}/metrics").text
+        assert "hypereyes_runs_reclaimed_total 1.0" in metrics
+        assert 'hypereyes_worker_fenced_writes_total{write="renew"} 1.0' in metrics
+    finished = [e for e in await collect(client, run_id) if isinstance(e.data, RunFinished)]
+    assert len(finished) == 1
+
+
+async def refunded(worker_url: str) -> bool:
+    return "hypereyes_runs_refunded_total 1.0" in httpx.get(f"{worker_url}/metrics").text
+
+
+async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_beside_it_go_on(
+    client: OrchestratorClient, redis_async: Redis, workers: WorkerFactory, tmp_path: Path
+) -> None:
+    """A poison run: every worker that starts it dies at once (SIGKILL, as an image that
+    runs it out of memory would), taking the runs it holds with it. The runs resumed with
+    it die too, with no turn done; at their last strike each is tried alone, so the poison
+    fails by itself (ORCH_MAX_ATTEMPTS) and the others complete."""
+    search = (
+        '<reason>r</reason><tool_call>{"name": "text_search", '
+        '"arguments": {"input": ["Hubble"]}}</tool_call>'
+    )
+    turns = [search, search, "<reason>r</reason><answer>A telescope.</answer>"]
+    runs = {"poison?": ["<reason>r</reason><answer>never</answer>"], "one?": turns, "two?": turns}
+    sim = script_sim(700, runs, tmp_path)
+    procs = {}
+
+    def start() -> None:
+        proc, url = workers(sim)
+        procs[_pid_of(proc)] = (proc, url)
+
+    start()
+    innocents = [await client.submit(q, []) for q in ("one?", "two?")]
+    poison = await client.submit("poison?", [])
+    killed: list[str] = []
+
+    async def kill_whoever_starts_it() -> None:
+        while True:
+            name = await owner(redis_async, poison)
+            if name is not None and name not in killed:
+                killed.append(name)
+                proc, _ = procs.pop(int(name.rsplit("-", 2)[1]))
+                proc.kill()
+                await asyncio.to_thread(start)
+            await asyncio.sleep(0.02)
+
+    killer = asyncio.create_task(kill_whoever_starts_it())
+    try:
+        poisoned = await asyncio.wait_for(client.wait(poison), timeout=120)
+        others = [await asyncio.wait_for(client.wait(r), timeout=120) for r in innocents]
+    finally:
+        killer.cancel()
+    assert poisoned.status == "failed" and poisoned.error is not None
+    assert poisoned.error.startswith("no worker finished the run in 3 attempts"), poisoned.error
+    assert len(killed) == 3  # it took down three workers, then no more
+    assert [r.status for r in others] == ["completed"] * 2, [r.error for r in others]
+    assert all(r.answer == "A telescope." for r in others)
+    for run_id in innocents:  # each died beside it twice, with no turn done, then went on
+        started = [e.data for e in await collect(client, run_id) if isinstance(e.data, RunStarted)]
+        assert [(s.attempt, s.turn) for s in started] == [(1, 0), (2, 0), (3, 0)]
+
+
+def _pid_of(proc: Process) -> int:
+    return proc.popen.pid
 
 
 async def test_runs_that_cannot_run_fail_with_a_reason(
     client: OrchestratorClient, redis_async: Redis, workers: WorkerFactory, heuristic_sim: str
 ) -> None:
     poisoned = await client.submit(MOSAIC.question, [image()])
-    await redis_async.hset(run_key(poisoned), "attempts", 3)  # as if 3 workers died on it
+    await redis_async.hset(run_key(poisoned), "strikes", 3)  # as if it took down 3 workers
     orphan_bytes = image() + b"\0"  # another sha256
     orphan = await client.submit(MOSAIC.question, [orphan_bytes])
     await redis_async.delete(ImageStore.key(content_hash(orphan_bytes)))
@@ -348,7 +469,8 @@ async def test_runs_that_cannot_run_fail_with_a_reason(
     runs = (poisoned, orphan, broken, unreadable)
     results = [await client.wait(run_id) for run_id in runs]
     assert [r.status for r in results] == ["failed"] * 4
-    assert results[0].error == "no worker finished the run in 3 attempts"
+    assert results[0].error is not None
+    assert results[0].error.startswith("no worker finished the run in 3 attempts")
     assert results[1].error is not None and "no longer in the image store" in results[1].error
     assert results[2].error is not None and results[2].error.startswith(
         "an input image can't be used"

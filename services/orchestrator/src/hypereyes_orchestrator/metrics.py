@@ -48,7 +48,25 @@ PENDING = Gauge(
     "hypereyes_run_queue_pending", "Runs delivered to a worker and not yet finished (all workers)."
 )
 RECLAIMED = Counter(
-    "hypereyes_runs_reclaimed_total", "Runs this worker took over from one that stopped renewing."
+    "hypereyes_runs_reclaimed_total",
+    "Runs this worker took over from one that stopped renewing them (or failed in its task "
+    "for them).",
+)
+RUNS_ALONE = Counter(
+    "hypereyes_runs_alone_total",
+    "Runs on their last strike this worker held until it could run them alone (it took "
+    "nothing new meanwhile).",
+)
+REFUNDED = Counter(
+    "hypereyes_runs_refunded_total",
+    "Runs taken from this worker while it was alive (paused, or too slow to renew): the "
+    "take-over's strike undone.",
+)
+FENCED = Counter(
+    "hypereyes_worker_fenced_writes_total",
+    "Writes of this worker refused because another worker had taken the run over, by write: "
+    "`event`, `checkpoint`, `finish`, `renew`.",
+    ["write"],
 )
 ABANDONED = Counter(
     "hypereyes_runs_abandoned_total",

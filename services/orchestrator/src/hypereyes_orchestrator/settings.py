@@ -65,7 +65,10 @@ class OrchestratorSettings(RunStoreSettings):
         "abandoned runs; under a third of the visibility timeout.",
     )
     ORCH_MAX_ATTEMPTS: Annotated[int, Field(ge=1, le=100)] = Field(
-        3, description="Deliveries of a run before it fails as one no worker can finish."
+        3,
+        description="Attempts at one turn of a run before it fails as one no worker can "
+        "finish: each a take-over after its worker stopped (or failed in its task for it) "
+        "with the turn not done. A worker that was only paused takes its take-over back.",
     )
     ORCH_DRAIN_TIMEOUT_S: Annotated[float, Field(ge=0)] = Field(
         30.0,

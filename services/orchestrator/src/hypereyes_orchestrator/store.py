@@ -4,9 +4,11 @@
   `workers`. An entry stays pending while a worker runs it, is acked and deleted at the
   end, and is reclaimed by another worker when its owner stops renewing it.
 - `hx:run:{id}`: a hash: `request`, `status` (`queued`, `running`, then the final one),
-  `owner` (the worker running it), `attempts`, `state` (the checkpoint; at the end, the
-  final state, which the SFT export rebuilds the conversation from), `turns`,
-  `result`, `cancel`, Redis-clock times `created_ms`, `started_ms`, `finished_ms`.
+  `owner` (the worker running it), `attempts` (deliveries), `state` (the checkpoint; at the
+  end, the final state, which the SFT export rebuilds the conversation from), `turns`,
+  `result`, `cancel`, Redis-clock times `created_ms`, `started_ms`, `finished_ms`; and
+  `strikes` (take-overs since the run last finished a turn) with `taken_from` (the worker
+  of the last one, which may refund it).
 - `hx:run:{id}:events`: the run's events (`type`, `data`), capped, expiring with the run.
   The script that appends one also publishes it on the channel `hx:run:{id}:live`
   (`{entry id} {data}`), so that followers get it at once (`follow`); the stream is the
@@ -103,27 +105,49 @@ redis.call('EXPIRE', KEYS[1], ARGV[4])
 return {1, entry}
 """
 
-# KEYS: run. ARGV: worker, ttl. → {'missing'} | {'done'} | {'run', attempts, now, request,
-# state, created_ms, cancel}
+# KEYS: run. ARGV: worker, ttl. A run still owned is taken over (its owner stopped renewing
+# it, or failed in its task for it): a strike, until the run next finishes a turn.
+# → {'missing'} | {'done'} | {'run', attempts, now, request, state, created_ms, cancel,
+# strikes, taken over (1 | 0)}
 START = (
     LUA_NOW_MS
     + """
 local status = redis.call('HGET', KEYS[1], 'status')
 if not status then return {'missing'} end
 if status ~= 'queued' and status ~= 'running' then return {'done'} end
+local owner = redis.call('HGET', KEYS[1], 'owner')
+local taken = 0
+if status == 'running' and owner then
+  redis.call('HINCRBY', KEYS[1], 'strikes', 1)
+  redis.call('HSET', KEYS[1], 'taken_from', owner)
+  taken = 1
+end
 redis.call('HSET', KEYS[1], 'owner', ARGV[1], 'status', 'running')
 redis.call('HSETNX', KEYS[1], 'started_ms', now)
 local attempts = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
 redis.call('EXPIRE', KEYS[1], ARGV[2])
-local f = redis.call('HMGET', KEYS[1], 'request', 'state', 'created_ms', 'cancel')
-return {'run', attempts, now, f[1], f[2] or '', f[3], f[4] or ''}
+local f = redis.call('HMGET', KEYS[1], 'request', 'state', 'created_ms', 'cancel', 'strikes')
+return {'run', attempts, now, f[1], f[2] or '', f[3], f[4] or '', f[5] or '0', taken}
 """
 )
+
+# KEYS: run. ARGV: worker. A worker that finds a run taken from it was alive (paused, or
+# too slow to renew): the take-over was not the run's doing, and its strike is undone,
+# once. → 1 | 0 (not taken from it last, or refunded already)
+REFUND = """
+if redis.call('HGET', KEYS[1], 'taken_from') ~= ARGV[1] then return 0 end
+if tonumber(redis.call('HGET', KEYS[1], 'strikes') or '0') > 0 then
+  redis.call('HINCRBY', KEYS[1], 'strikes', -1)
+end
+redis.call('HDEL', KEYS[1], 'taken_from')
+return 1
+"""
 
 # KEYS: run. ARGV: worker, state, turns, ttl. → -1 (not ours), 0, 1 (cancel requested)
 CHECKPOINT = """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return -1 end
 redis.call('HSET', KEYS[1], 'state', ARGV[2], 'turns', ARGV[3])
+redis.call('HDEL', KEYS[1], 'strikes', 'taken_from')
 redis.call('EXPIRE', KEYS[1], ARGV[4])
 return redis.call('HEXISTS', KEYS[1], 'cancel')
 """
@@ -150,15 +174,32 @@ redis.call('XCLAIM', KEYS[2], ARGV[2], ARGV[1], 0, ARGV[3], 'JUSTID')
 return redis.call('HEXISTS', KEYS[1], 'cancel')
 """
 
-# KEYS: run, stream. ARGV: worker, group, entry, idle ms. Hands a run back (a worker that
-# shuts down): its entry looks abandoned at once, so the next reclaim takes it; a hand-back
-# is not a failed attempt.
+# KEYS: run, stream. ARGV: worker, group, entry, idle ms, failed ('1' | ''). Hands a run
+# back: its entry looks abandoned at once, so the next reclaim takes it. A worker shutting
+# down gives it up (not an attempt); one whose task for it failed keeps it owned, so that
+# the next start takes it over (a strike). → 1, or 0 (not ours)
 RELEASE = """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return 0 end
-redis.call('HDEL', KEYS[1], 'owner')
-redis.call('HINCRBY', KEYS[1], 'attempts', -1)
+if ARGV[5] ~= '1' then
+  redis.call('HDEL', KEYS[1], 'owner')
+  redis.call('HINCRBY', KEYS[1], 'attempts', -1)
+end
 redis.call('XCLAIM', KEYS[2], ARGV[2], ARGV[1], 0, ARGV[3], 'IDLE', ARGV[4], 'JUSTID')
 return 1
+"""
+
+# KEYS: stream. ARGV: worker, group, entries. Restarts the idle time of the entries still
+# pending with `worker` (one reclaimed by another meanwhile is left to it). → those entries
+KEEP = """
+local kept = {}
+for i = 3, #ARGV do
+  local p = redis.call('XPENDING', KEYS[1], ARGV[2], ARGV[i], ARGV[i], 1)
+  if p[1] and p[1][2] == ARGV[1] then
+    redis.call('XCLAIM', KEYS[1], ARGV[2], ARGV[1], 0, ARGV[i], 'JUSTID')
+    table.insert(kept, ARGV[i])
+  end
+end
+return kept
 """
 
 # KEYS: run, stream, events. ARGV: worker, _FINISH's, the final state. → 1, or 0 (not ours)
@@ -265,6 +306,11 @@ class Started:
     cancel_requested: bool
     request_json: bytes
     checkpoint_json: bytes | None
+    strikes: int = 0
+    """Take-overs since the run last finished a turn (this one included): its workers
+    stopped, or failed in their task for it, with no progress in between."""
+    taken_over: bool = False
+    """This start took the run over from a worker that stopped renewing it."""
 
     def read(self) -> tuple[RunRequest, RunState]:
         """The request and the state to go on from (a fresh one before the first
@@ -299,8 +345,8 @@ class RunStore:
         self._submit, self._start, self._checkpoint = (
             register(x) for x in (SUBMIT, START, CHECKPOINT)
         )
-        self._emit, self._heartbeat, self._release = (
-            register(x) for x in (EMIT, HEARTBEAT, RELEASE)
+        self._emit, self._heartbeat, self._release, self._refund, self._keep = (
+            register(x) for x in (EMIT, HEARTBEAT, RELEASE, REFUND, KEEP)
         )
         self._finish, self._cancel = register(FINISH), register(CANCEL)
         self._admission = register(ADMISSION)
@@ -478,7 +524,31 @@ class RunStore:
             checkpoint_json=reply[4] or None,
             created_ms=int(reply[5]),
             cancel_requested=bool(reply[6]),
+            strikes=int(reply[7]),
+            taken_over=bool(reply[8]),
         )
+
+    async def strikes_if_taken_over(self, run_id: str) -> int | None:
+        """The run's strikes so far if starting it now takes it over (it is still owned by
+        a worker that stopped renewing it); None if it does not."""
+        status, owner, strikes = await self.redis.hmget(
+            run_key(run_id), ["status", "owner", "strikes"]
+        )
+        if status != b"running" or owner is None:
+            return None
+        return int(strikes or 0)
+
+    async def keep(self, worker: str, entries: Sequence[str]) -> set[str]:
+        """Keep entries `worker` holds but has not started (their idle time restarts), so
+        that no other worker reclaims them meanwhile: those still its own."""
+        if not entries:
+            return set()
+        kept = await self._keep(keys=[STREAM], args=[worker, GROUP, *entries])
+        return {_text(entry) for entry in kept}
+
+    async def refund(self, run_id: str, worker: str) -> bool:
+        """`worker` was alive when the run was taken from it: undo that take-over's strike."""
+        return int(await self._refund(keys=[run_key(run_id)], args=[worker])) == 1
 
     async def checkpoint(self, run_id: str, worker: str, body: str, *, turns: int) -> Claim:
         """Save the run's state (`body`, a serialised `RunState`) as its checkpoint."""
@@ -506,10 +576,14 @@ class RunStore:
             answers = await pipe.execute()
         return [_claim(answer) for answer in answers]
 
-    async def release(self, run_id: str, worker: str, entry: str, *, idle_ms: int) -> bool:
-        """Hand a run back (a worker shutting down): resumed elsewhere at once."""
+    async def release(
+        self, run_id: str, worker: str, entry: str, *, idle_ms: int, failed: bool = False
+    ) -> bool:
+        """Hand a run back, resumed elsewhere at once: given up by a worker shutting down,
+        or `failed` in its task (a strike against the run)."""
         done = await self._release(
-            keys=[run_key(run_id), STREAM], args=[worker, GROUP, entry, idle_ms]
+            keys=[run_key(run_id), STREAM],
+            args=[worker, GROUP, entry, idle_ms, "1" if failed else ""],
         )
         return int(done) == 1
 

@@ -6,7 +6,10 @@ A worker reads new entries through the consumer group (never more than
 - renews the claim of each run it holds, and reads its cancellation flag;
 - takes over entries no worker renewed for `ORCH_VISIBILITY_TIMEOUT_S` (a dead worker's)
   and resumes them from their last checkpoint: the interrupted turn runs again, no
-  earlier one does;
+  earlier one does. A take-over is a strike against the run until it next finishes a
+  turn, and undone when the worker it was taken from turns out alive (paused); a run on
+  its last strike is tried alone (this worker takes nothing else until it is), so that a
+  run that takes its worker down fails by itself, not the runs resumed beside it;
 - stops any run another worker took over from it (it had stalled past the timeout);
 - publishes the queue's backlog and its own liveness (`hx:workers`).
 
@@ -51,6 +54,10 @@ class _Active:
     cancel: asyncio.Event = field(default_factory=asyncio.Event)
     started: bool = False
     """Owned in Redis: only then is it renewed."""
+    reclaimed: bool = False
+    """Taken from a worker that stopped renewing it: perhaps on its last strike."""
+    alone: bool = False
+    """On its last strike: held until it can run alone, then run alone."""
     lost: bool = False
 
 
@@ -65,6 +72,8 @@ class Worker:
         self._images = ImageStore(redis, ttl_s=settings.ORCH_RUN_TTL_S)
         self._active: dict[str, _Active] = {}
         self._freed = asyncio.Event()
+        self._ended = asyncio.Condition()
+        """Notified as each run ends: a run waiting to be alone looks again."""
         self._stopping = asyncio.Event()
         self._last_tick = 0.0
         self._cursor = "0-0"
@@ -101,9 +110,16 @@ class Worker:
         with contextlib.suppress(RedisError):
             await self._store.leave(self.name)
 
+    def _taking(self) -> int:
+        """How many more runs this worker takes: none while a run waits to run alone, or
+        runs alone."""
+        if any(a.alone for a in self._active.values()):
+            return 0
+        return self._settings.ORCH_CONCURRENCY - len(self._active)
+
     async def _consume(self) -> None:
         while not self._stopping.is_set():
-            free = self._settings.ORCH_CONCURRENCY - len(self._active)
+            free = self._taking()
             if free <= 0:
                 self._freed.clear()
                 await self._wait(self._freed, 1.0)
@@ -118,7 +134,7 @@ class Worker:
                 log.exception("consuming %s failed; retrying", STREAM)
                 await self._wait(self._stopping, 1.0)
 
-    async def _spawn(self, delivery: Delivery) -> None:
+    async def _spawn(self, delivery: Delivery, *, reclaimed: bool = False) -> None:
         run_id = delivery.run_id
         if run_id is None:
             log.warning("dropping stream entry %s: no valid run id", delivery.entry)
@@ -130,7 +146,7 @@ class Worker:
             # Read or reclaimed just as we filled up or left: the next reclaim anywhere takes it.
             await self._store.hand_back(self.name, delivery.entry, idle_ms=self._idle_ms + 1)
             return
-        active = _Active(run_id, delivery.entry)
+        active = _Active(run_id, delivery.entry, reclaimed=reclaimed)
         self._active[run_id] = active
         active.task = asyncio.create_task(self._execute(active, delivery.trace))
 
@@ -140,41 +156,72 @@ class Worker:
             await self._run(active)
         except RunAbandoned as exc:
             if active.lost:
-                metrics.ABANDONED.inc()
+                await self._abandon(active)
             log.warning("run %s stopped here, left for another attempt: %s", active.run_id, exc)
         except RedisError as exc:  # the run stays pending: it is reclaimed and resumed
             log.warning("run %s: Redis failed (%s); left for reclaim", active.run_id, exc)
-        except Exception:  # a bug: left pending, so it is retried until ORCH_MAX_ATTEMPTS
+        except Exception:  # a bug: handed back at once, a strike (ORCH_MAX_ATTEMPTS) on the run
             log.exception(
                 "run %s failed in its worker task; left for another attempt", active.run_id
             )
+            await self._release(active, failed=True)
         except asyncio.CancelledError:
             if not active.lost:  # shutting down: hand it over, then let the cancel through
                 await self._release(active)
                 raise
-            metrics.ABANDONED.inc()
+            await self._abandon(active)
             log.warning("run %s was taken over by another worker; stopped here", active.run_id)
         finally:
             otel_context.detach(token)
             self._active.pop(active.run_id, None)
             self._freed.set()
+            async with self._ended:
+                self._ended.notify_all()
             # The run's images are garbage now; their memory goes back to the system (in a
             # thread: trimming a large heap takes milliseconds).
             with contextlib.suppress(RuntimeError):  # the executor is gone: shutting down
                 asyncio.get_running_loop().run_in_executor(None, release_memory)
 
+    async def _abandon(self, active: _Active) -> None:
+        """The run was taken from this worker, alive: not the run's fault, nor a crash."""
+        metrics.ABANDONED.inc()
+        with contextlib.suppress(RedisError):
+            if await self._store.refund(active.run_id, self.name):
+                metrics.REFUNDED.inc()
+
+    async def _alone(self, active: _Active) -> None:
+        """Hold a run on its last strike (its entry kept, not started) until it is this
+        worker's only started run and the first of those waiting: a run that takes its
+        worker down then fails alone; the runs resumed with it go on."""
+        strikes = await self._store.strikes_if_taken_over(active.run_id)
+        if strikes is None or strikes + 1 != self._settings.ORCH_MAX_ATTEMPTS - 1:
+            return
+        active.alone = True
+        metrics.RUNS_ALONE.inc()
+
+        def turn() -> bool:
+            waiting = next(a for a in self._active.values() if a.alone and not a.started)
+            return waiting is active and not any(a.started for a in self._active.values())
+
+        async with self._ended:
+            await self._ended.wait_for(turn)
+
     async def _run(self, active: _Active) -> None:
+        if active.reclaimed:
+            await self._alone(active)
         started = await self._store.start(active.run_id, self.name)
         if started is None:  # finished (say, cancelled while queued) or expired
             await self._store.drop(active.entry)
             return
         active.started = True
+        if started.taken_over:
+            metrics.RECLAIMED.inc()
         hooks = _Hooks(
             functools.partial(self._emit, active), functools.partial(self._checkpoint, active)
         )
         # Checked first, so that a run that crashes its worker whatever it holds still ends.
-        if started.attempts > self._settings.ORCH_MAX_ATTEMPTS:
-            error = f"no worker finished the run in {started.attempts - 1} attempts"
+        error = self._given_up(started)
+        if error is not None:
             await self._fail(active, hooks, error)
             return
         try:
@@ -201,10 +248,18 @@ class Worker:
             metrics.QUEUE_WAIT.observe(state.queue_s)
         if started.cancel_requested:
             active.cancel.set()
-        if started.attempts > 1:
-            metrics.RECLAIMED.inc()
         turn = len(state.trajectory)
         await hooks.event(events.RunStarted(attempt=started.attempts, worker=self.name, turn=turn))
+
+    def _given_up(self, started: Started) -> str | None:
+        """Why a run is not tried again: it took down (or failed) every worker that tried
+        one of its turns, ORCH_MAX_ATTEMPTS times in a row."""
+        if started.strikes < self._settings.ORCH_MAX_ATTEMPTS:
+            return None
+        return (
+            f"no worker finished the run in {started.strikes} attempts (each time its worker "
+            "stopped, or failed in its task for it, before the turn it was on was done)"
+        )
 
     async def _fail(self, active: _Active, hooks: "_Hooks", error: str) -> None:
         """End a run that can't be run at all (no usable state), saying why."""
@@ -215,6 +270,7 @@ class Worker:
     async def _finish(self, active: _Active, state: RunState | None, result: RunResult) -> None:
         if not await self._store.finish(active.run_id, self.name, result, state):
             active.lost = True
+            metrics.FENCED.labels("finish").inc()
             raise RunAbandoned("another worker took the run over")
 
     async def _emit(self, active: _Active, event: events.Event) -> None:
@@ -224,6 +280,7 @@ class Worker:
             raise RunAbandoned(f"Redis failed ({type(exc).__name__})") from exc
         if added is None:
             active.lost = True
+            metrics.FENCED.labels("event").inc()
             raise RunAbandoned("another worker took the run over")
 
     async def _checkpoint(self, active: _Active, state: RunState) -> None:
@@ -237,16 +294,19 @@ class Worker:
             raise RunAbandoned(f"Redis failed ({type(exc).__name__})") from exc
         if claim == "lost":
             active.lost = True
+            metrics.FENCED.labels("checkpoint").inc()
             raise RunAbandoned("another worker took the run over")
         if claim == "cancel":
             active.cancel.set()
 
-    async def _release(self, active: _Active) -> None:
-        if not active.started:
-            return  # not ours yet: its entry is still pending and will be reclaimed
+    async def _release(self, active: _Active, *, failed: bool = False) -> None:
+        if not active.started:  # not started here: its entry, marked idle, goes to the next reclaim
+            with contextlib.suppress(RedisError):
+                await self._store.hand_back(self.name, active.entry, idle_ms=self._idle_ms + 1)
+            return
         with contextlib.suppress(RedisError):
             await self._store.release(
-                active.run_id, self.name, active.entry, idle_ms=self._idle_ms + 1
+                active.run_id, self.name, active.entry, idle_ms=self._idle_ms + 1, failed=failed
             )
             log.info("run %s handed back for another worker", active.run_id)
 
@@ -269,6 +329,12 @@ class Worker:
             await asyncio.sleep(self._settings.ORCH_HEARTBEAT_S)
 
     async def _renew(self) -> None:
+        waiting = [a for a in self._active.values() if a.alone and not a.started]
+        kept = await self._store.keep(self.name, [a.entry for a in waiting])
+        for a in waiting:
+            if a.entry not in kept and a.task is not None:  # reclaimed while this worker stalled
+                a.lost = True
+                a.task.cancel()
         held = [a for a in self._active.values() if a.started and not a.lost]
         if not held:
             return
@@ -276,12 +342,13 @@ class Worker:
         for a, claim in zip(held, claims, strict=True):
             if claim == "lost" and a.task is not None:
                 a.lost = True
+                metrics.FENCED.labels("renew").inc()
                 a.task.cancel()
             elif claim == "cancel":
                 a.cancel.set()
 
     async def _reclaim(self) -> None:
-        free = self._settings.ORCH_CONCURRENCY - len(self._active)
+        free = self._taking()
         if free <= 0 or self._stopping.is_set():
             return
         self._cursor, claimed = await self._store.reclaim(
@@ -290,7 +357,7 @@ class Worker:
         for delivery in claimed:
             if delivery.run_id is not None:
                 log.info("reclaiming run %s", delivery.run_id)
-            await self._spawn(delivery)
+            await self._spawn(delivery, reclaimed=True)
 
     async def _publish(self) -> None:
         lag, pending = await self._store.publish(self.name, alive_ms=self._idle_ms)
