@@ -336,14 +336,14 @@ async def test_a_worker_that_lost_its_run_stops_and_the_run_is_finished_once(
     assert 'hypereyes_worker_fenced_writes_total{write="renew"} 1.0' in metrics
 
 
-def script_sim(ttft_ms: int, runs: dict[str, list[str]], folder: Path) -> str:
+def script_sim(processes: Processes, ttft_ms: int, runs: dict[str, list[str]], folder: Path) -> str:
     """policy-sim replaying `runs` (question → turns), each turn taking `ttft_ms`."""
     script = folder / "script.jsonl"
     script.write_text(
         "".join(json.dumps({"question": q, "turns": t}) + "\n" for q, t in runs.items())
     )
     env = {"SIM_POLICY": "script", "SIM_SCRIPT": str(script), "SIM_TTFT_MS": str(ttft_ms)}
-    return f"{start_policy_sim(env)[1]}/v1"
+    return f"{processes.keep(start_policy_sim(env))[1]}/v1"
 
 
 async def owner(redis_async: Redis, run_id: str) -> str | None:
@@ -356,13 +356,19 @@ async def owned_by_other(redis_async: Redis, run_id: str, than: str | None) -> b
 
 
 async def test_a_paused_workers_runs_go_on_and_its_pauses_count_against_no_run(
-    client: OrchestratorClient, redis_async: Redis, workers: WorkerFactory, tmp_path: Path
+    client: OrchestratorClient,
+    redis_async: Redis,
+    workers: WorkerFactory,
+    processes: Processes,
+    tmp_path: Path,
 ) -> None:
     """Paused past the visibility timeout, twice, in the same turn: each time the run is
     taken over (a strike), and each time the worker it was taken from, woken, finds it
     gone, writes nothing more into it, and takes the strike back. With two attempts
     allowed, the run would otherwise fail at the second take-over."""
-    sim = script_sim(6000, {"Q?": ["<reason>Known.</reason><answer>A</answer>"]}, tmp_path)
+    sim = script_sim(
+        processes, 6000, {"Q?": ["<reason>Known.</reason><answer>A</answer>"]}, tmp_path
+    )
     first, first_url = workers(sim, ORCH_MAX_ATTEMPTS=2)
     run_id = await client.submit("Q?", [])
     await eventually(
@@ -400,7 +406,11 @@ async def refunded(worker_url: str) -> bool:
 
 
 async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_beside_it_go_on(
-    client: OrchestratorClient, redis_async: Redis, workers: WorkerFactory, tmp_path: Path
+    client: OrchestratorClient,
+    redis_async: Redis,
+    workers: WorkerFactory,
+    processes: Processes,
+    tmp_path: Path,
 ) -> None:
     """A poison run: every worker that starts it dies at once (SIGKILL, as an image that
     runs it out of memory would), taking the runs it holds with it. The runs resumed with
@@ -412,7 +422,7 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
     )
     turns = [search, search, "<reason>r</reason><answer>A telescope.</answer>"]
     runs = {"poison?": ["<reason>r</reason><answer>never</answer>"], "one?": turns, "two?": turns}
-    sim = script_sim(700, runs, tmp_path)
+    sim = script_sim(processes, 700, runs, tmp_path)
     procs = {}
 
     def start() -> None:
@@ -423,6 +433,7 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
     innocents = [await client.submit(q, []) for q in ("one?", "two?")]
     poison = await client.submit("poison?", [])
     killed: list[str] = []
+    replacing: list[asyncio.Future[None]] = []
 
     async def kill_whoever_starts_it() -> None:
         while True:
@@ -431,15 +442,17 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
                 killed.append(name)
                 proc, _ = procs.pop(int(name.rsplit("-", 2)[1]))
                 proc.kill()
-                await asyncio.to_thread(start)
+                replacing.append(asyncio.ensure_future(asyncio.to_thread(start)))
+                await asyncio.shield(replacing[-1])
             await asyncio.sleep(0.02)
 
     killer = asyncio.create_task(kill_whoever_starts_it())
     try:
-        poisoned = await asyncio.wait_for(client.wait(poison), timeout=120)
-        others = [await asyncio.wait_for(client.wait(r), timeout=120) for r in innocents]
+        poisoned = await asyncio.wait_for(client.wait(poison), timeout=90)
+        others = [await asyncio.wait_for(client.wait(r), timeout=30) for r in innocents]
     finally:
-        killer.cancel()
+        killer.cancel()  # and waited for, with the worker it was starting: none outlives the test
+        await asyncio.gather(killer, *replacing, return_exceptions=True)
     assert poisoned.status == "failed" and poisoned.error is not None
     assert poisoned.error.startswith("no worker finished the run in 3 attempts"), poisoned.error
     assert len(killed) == 3  # it took down three workers, then no more

@@ -72,8 +72,9 @@ class Worker:
         self._images = ImageStore(redis, ttl_s=settings.ORCH_RUN_TTL_S)
         self._active: dict[str, _Active] = {}
         self._freed = asyncio.Event()
-        self._ended = asyncio.Condition()
-        """Notified as each run ends: a run waiting to be alone looks again."""
+        self._changed = asyncio.Condition()
+        """Notified as a run ends or starts to wait to run alone: the waiting look again."""
+        self._running_alone: _Active | None = None
         self._stopping = asyncio.Event()
         self._last_tick = 0.0
         self._cursor = "0-0"
@@ -174,9 +175,11 @@ class Worker:
         finally:
             otel_context.detach(token)
             self._active.pop(active.run_id, None)
+            if self._running_alone is active:
+                self._running_alone = None
             self._freed.set()
-            async with self._ended:
-                self._ended.notify_all()
+            async with self._changed:
+                self._changed.notify_all()
             # The run's images are garbage now; their memory goes back to the system (in a
             # thread: trimming a large heap takes milliseconds).
             with contextlib.suppress(RuntimeError):  # the executor is gone: shutting down
@@ -196,15 +199,19 @@ class Worker:
         strikes = await self._store.strikes_if_taken_over(active.run_id)
         if strikes is None or strikes + 1 != self._settings.ORCH_MAX_ATTEMPTS - 1:
             return
-        active.alone = True
         metrics.RUNS_ALONE.inc()
 
         def turn() -> bool:
-            waiting = next(a for a in self._active.values() if a.alone and not a.started)
-            return waiting is active and not any(a.started for a in self._active.values())
+            if self._running_alone is not None:
+                return False
+            first = next(a for a in self._active.values() if a.alone)
+            return first is active and all(a.alone for a in self._active.values())
 
-        async with self._ended:
-            await self._ended.wait_for(turn)
+        async with self._changed:
+            active.alone = True
+            self._changed.notify_all()
+            await self._changed.wait_for(turn)
+            self._running_alone = active
 
     async def _run(self, active: _Active) -> None:
         if active.reclaimed:
