@@ -29,8 +29,9 @@ x-python-service: &python-service
 services:
   redis:
     image: redis:7.4
-    # Runs, checkpoints and the search cache live here: append-only file on a volume.
-    command: ["redis-server", "--appendonly", "yes", "--save", "60 1000"]
+    # Runs, checkpoints and the search cache live here: every write in the append-only
+    # file on a volume, fsynced each second (a crash loses at most about a second).
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--save", "60 1000"]
     restart: unless-stopped
     volumes:
       - redis-data:/data

@@ -21,7 +21,7 @@ from redis.asyncio import Redis
 from demo.mosaics import HERE, MOSAICS
 from hypereyes.images import content_hash
 from hypereyes.imagestore import ImageStore
-from hypereyes_cli.supervisor import Process
+from hypereyes_cli.supervisor import Process, RedisServer
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.events import (
     EVENT,
@@ -465,6 +465,36 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
 
 def _pid_of(proc: Process) -> int:
     return proc.popen.pid
+
+
+async def test_runs_ride_out_redis_killed_and_restarted_on_its_append_only_file(
+    workers: WorkerFactory, slow_script_sim: str, tmp_path: Path
+) -> None:
+    """Redis SIGKILLed mid-run, down for 3 s, then started again on its folder: it loads
+    its append-only file (every acknowledged write is in it: a crash of Redis alone loses
+    none; one of the machine, about a second's). The worker rides the gap out, and each run
+    goes on from its last checkpoint and completes, its turns as an uninterrupted run's."""
+    server = RedisServer(tmp_path / "redis")
+    server.start()
+    try:
+        workers(slow_script_sim, REDIS_URL=server.url)
+        before = Redis.from_url(server.url)
+        client = OrchestratorClient(before)
+        runs = [await client.submit(QUESTION, [image()]) for _ in range(3)]
+        for run_id in runs:
+            await turns_done(client, run_id, 1)
+        server.kill()
+        await before.aclose()
+        await asyncio.sleep(3)  # down for longer than the visibility timeout (the fault itself)
+        server.start()
+        after = OrchestratorClient(Redis.from_url(server.url))
+        results = [await asyncio.wait_for(after.wait(run_id), timeout=60) for run_id in runs]
+        assert [r.status for r in results] == ["completed"] * 3, [r.error for r in results]
+        assert all([t.raw for t in r.trajectory] == TURNS for r in results)
+        attempts = [(await after.get(run_id)).attempts for run_id in runs]
+        assert all(n <= 2 for n in attempts), attempts  # resumed at most once
+    finally:
+        server.stop()
 
 
 async def test_runs_that_cannot_run_fail_with_a_reason(

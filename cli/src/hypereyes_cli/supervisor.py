@@ -153,37 +153,50 @@ def redis_reachable(url: str) -> bool:
         client.close()
 
 
-@contextlib.contextmanager
-def redis_server(port: int | None = None) -> Iterator[str]:
-    """A throwaway, non-persistent Redis server on a free port; yields its URL."""
-    port = port or free_port()
-    workdir = tempfile.mkdtemp(prefix="hx-redis-")
-    url = f"redis://127.0.0.1:{port}/0"
-    proc = Process(
-        "redis",
-        [
-            redis_server_binary(),
-            "--port",
-            str(port),
-            "--bind",
-            "127.0.0.1",
-            "--save",
-            "",
-            "--appendonly",
-            "no",
-            "--dir",
-            workdir,
-        ],
-    )
-    try:
+class RedisServer:
+    """A private Redis server, durable as a deployment's: every write goes to its
+    append-only file in `folder`, fsynced every second (a crash loses at most about a
+    second of writes), and a restart on the same folder loads it back."""
+
+    def __init__(self, folder: Path, port: int | None = None) -> None:
+        self.folder = folder
+        self.port = port or free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self._proc: Process | None = None
+
+    def start(self) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        argv = [redis_server_binary(), "--port", str(self.port), "--bind", "127.0.0.1"]
+        argv += ["--dir", str(self.folder), "--save", ""]
+        argv += ["--appendonly", "yes", "--appendfsync", "everysec"]
+        proc = self._proc = Process("redis", argv)
 
         def up() -> bool:
             if not proc.alive():
                 raise RuntimeError(f"redis-server exited:\n{proc.log()}")
-            return redis_reachable(url)
+            return redis_reachable(self.url)
 
         wait_until(up, timeout_s=15, what="redis-server", interval_s=0.05)
-        yield url
+
+    def kill(self) -> None:
+        """SIGKILL, as in a crash: what was not yet fsynced is lost."""
+        if self._proc is not None:
+            self._proc.kill()
+
+    def stop(self) -> None:
+        if self._proc is not None:
+            self._proc.stop()
+
+
+@contextlib.contextmanager
+def redis_server(port: int | None = None, *, folder: Path | None = None) -> Iterator[str]:
+    """A private Redis server on a free port (or `port`), its append-only file in `folder`
+    (kept), else in a temporary folder removed after; yields its URL."""
+    server = RedisServer(folder or Path(tempfile.mkdtemp(prefix="hx-redis-")), port)
+    server.start()
+    try:
+        yield server.url
     finally:
-        proc.stop()
-        shutil.rmtree(workdir, ignore_errors=True)
+        server.stop()
+        if folder is None:
+            shutil.rmtree(server.folder, ignore_errors=True)

@@ -1,10 +1,10 @@
 """`hypereyes up`: the whole stack on this machine, no Docker needed.
 
-Redis (REDIS_URL, else one on 6379, else a private one), the search adapter (the local
-demo corpus unless a SerpAPI key is set), policy-sim unless POLICY_URL names a real vLLM,
-orchestrator workers and the gateway, as child processes; each is waited on until it
-is healthy. A development API key is made once (`.hypereyes/dev_api_key`) unless
-HYPEREYES_API_KEYS is set. Ctrl-C stops everything.
+Redis (REDIS_URL, else one on 6379, else a private one, append-only in
+`.hypereyes/redis`), the search adapter (the local demo corpus unless a SerpAPI key is
+set), policy-sim unless POLICY_URL names a real vLLM, orchestrator workers and the gateway,
+as child processes; each is waited on until it is healthy. A development API key is made
+once (`.hypereyes/dev_api_key`) unless HYPEREYES_API_KEYS is set. Ctrl-C stops everything.
 """
 
 import contextlib
@@ -29,13 +29,16 @@ from hypereyes_cli.supervisor import (
 
 DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
 DEV_KEY_FILE = Path(".hypereyes/dev_api_key")
+REDIS_FOLDER = Path(".hypereyes/redis")
+"""The private Redis's data: runs and the search cache outlive a restart of `up`."""
 DEMO_IMAGE = "demo/two_people.jpg"
 DEMO_QUESTION = "Who are the two people in this picture?"
 
 
 @contextlib.contextmanager
 def _redis(url: str | None) -> Iterator[str]:
-    """REDIS_URL when set; else the local Redis on 6379 when up; else a private one."""
+    """REDIS_URL when set; else the local Redis on 6379 when up; else a private one, its
+    append-only file kept in REDIS_FOLDER."""
     if url:
         if not redis_reachable(url):
             raise SystemExit(f"hypereyes up: REDIS_URL {url} is not reachable")
@@ -43,8 +46,8 @@ def _redis(url: str | None) -> Iterator[str]:
     elif redis_reachable(DEFAULT_REDIS_URL):
         yield DEFAULT_REDIS_URL
     else:
-        with redis_server() as started:
-            print(f"started redis-server at {started}")
+        with redis_server(folder=REDIS_FOLDER) as started:
+            print(f"started redis-server at {started} (append-only, in {REDIS_FOLDER})")
             yield started
 
 
