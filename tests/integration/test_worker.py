@@ -427,7 +427,7 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
 
     def start() -> None:
         proc, url = workers(sim)
-        procs[_pid_of(proc)] = (proc, url)
+        procs[proc.popen.pid] = (proc, url)
 
     start()
     innocents = [await client.submit(q, []) for q in ("one?", "two?")]
@@ -461,10 +461,6 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
     for run_id in innocents:  # each died beside it twice, with no turn done, then went on
         started = [e.data for e in await collect(client, run_id) if isinstance(e.data, RunStarted)]
         assert [(s.attempt, s.turn) for s in started] == [(1, 0), (2, 0), (3, 0)]
-
-
-def _pid_of(proc: Process) -> int:
-    return proc.popen.pid
 
 
 async def test_runs_ride_out_redis_killed_and_restarted_on_its_append_only_file(

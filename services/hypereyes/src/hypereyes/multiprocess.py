@@ -79,10 +79,11 @@ class _Service(Collector):
 
     def _pids(self) -> list[int]:
         pids = {int(m[1]) for name in os.listdir(self._folder) if (m := _PID.search(name))}
-        for dead in (pid for pid in pids if not _alive(pid)):
+        live = sorted(pid for pid in pids if _alive(pid))
+        for dead in pids.difference(live):
             # A restarted worker's gauges must not count on; its counters still do.
             mark_process_dead(dead, str(self._folder))  # type: ignore[no-untyped-call]
-        return sorted(pid for pid in pids if _alive(pid))
+        return live
 
     def collect(self) -> Iterator[Metric]:
         live = self._pids()  # first: a dead process's gauges are dropped before the merge
