@@ -59,6 +59,11 @@ DEFAULT_CONFIG: JSON = {
     "error_rate": 0.0,
     "fail_next": 0,
     "fail_status": 500,
+    # when not empty, each injected failure's status is drawn from these instead
+    "fail_statuses": [],
+    # the share of searches that hang for hang_ms before answering: a caller's timeout
+    "hang_rate": 0.0,
+    "hang_ms": 0.0,
     "retry_after": None,
     "fail_substrings": [],
 }
@@ -94,6 +99,12 @@ _CONFIG_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "error_rate": (lambda v: _is_number(v) and 0 <= v <= 1, "a number from 0 to 1"),
     "fail_next": (_is_count, "a non-negative integer"),
     "fail_status": (lambda v: _is_count(v) and 400 <= v <= 599, "an HTTP error status (400-599)"),
+    "fail_statuses": (
+        lambda v: isinstance(v, list) and all(_is_count(x) and 400 <= x <= 599 for x in v),
+        "a list of HTTP error statuses (400-599)",
+    ),
+    "hang_rate": (lambda v: _is_number(v) and 0 <= v <= 1, "a number from 0 to 1"),
+    "hang_ms": (lambda v: _is_number(v) and v >= 0, "a non-negative number"),
     "retry_after": (lambda v: v is None or (_is_number(v) and v >= 0), "a number >= 0 or null"),
     "fail_substrings": (
         lambda v: isinstance(v, list) and all(isinstance(s, str) and s for s in v),
@@ -204,7 +215,7 @@ def _failure_message(status: int) -> str:
 
 
 def _injected_failure() -> JSONResponse:
-    status = int(CONFIG["fail_status"])
+    status = int(random.choice(CONFIG["fail_statuses"] or [CONFIG["fail_status"]]))
     headers = None
     if CONFIG["retry_after"] is not None:
         headers = {"Retry-After": f"{float(CONFIG['retry_after']):g}"}
@@ -224,8 +235,11 @@ def _should_fail(value: str) -> bool:
 
 def _delay_ms(engine: str) -> float:
     latency = CONFIG["engine_latency"].get(engine) or CONFIG
-    return float(latency.get("latency_ms", 0)) + random.uniform(
-        0, float(latency.get("jitter_ms", 0))
+    hang = float(CONFIG["hang_ms"]) if random.random() < float(CONFIG["hang_rate"]) else 0.0
+    return (
+        hang
+        + float(latency.get("latency_ms", 0))
+        + random.uniform(0, float(latency.get("jitter_ms", 0)))
     )
 
 

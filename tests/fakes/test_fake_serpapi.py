@@ -171,6 +171,22 @@ def test_fail_next_retry_after_and_substrings(client: httpx.Client) -> None:
     assert bad.status_code == 400
 
 
+def test_failures_drawn_from_several_statuses_and_hangs(client: httpx.Client) -> None:
+    client.post("/_control/config", json={"error_rate": 1, "fail_statuses": [429, 503]})
+    statuses = {_search(client, q=f"q{i}").status_code for i in range(40)}
+    assert statuses == {429, 503}  # 2^-39 that one of them is never drawn
+
+    client.post("/_control/config", json={"error_rate": 0, "hang_rate": 1, "hang_ms": 1000})
+    with pytest.raises(httpx.ReadTimeout):
+        client.get("/search.json", params={"api_key": KEY, "q": "hangs"}, timeout=0.3)
+    client.post("/_control/config", json={"hang_rate": 0})
+    deadline = time.monotonic() + 5  # the hung search ends on its own, after its second
+    while client.get("/_control/stats").json()["inflight"] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _search(client, q="answers").status_code == 200
+    assert client.post("/_control/config", json={"fail_statuses": [200]}).status_code == 400
+
+
 def test_peak_inflight_with_concurrency() -> None:
     n = 50
 

@@ -17,6 +17,7 @@ from demo.mosaics import grid
 from hypereyes.protocol import observations as obs
 from hypereyes.protocol.actions import parse_turn
 from hypereyes_cli.supervisor import Process
+from hypereyes_policy_sim import requestlog
 from hypereyes_search.settings import DEMO_CORPUS_DIR
 from tests.procs import start_policy_sim
 
@@ -337,3 +338,39 @@ async def test_fault_injection_and_vllm_metrics(start_sim: SimFactory) -> None:
         "vllm:request_success_total",
     ):
         assert name in text
+
+
+async def test_faults_change_while_it_runs_and_every_answer_is_logged(
+    start_sim: SimFactory, tmp_path: Path
+) -> None:
+    log = tmp_path / "answered.jsonl"
+    base = start_sim(SIM_CONTROL="true", SIM_REQUEST_LOG=log)
+    control = base.removesuffix("/v1") + "/_control/faults"
+    client = openai.AsyncOpenAI(base_url=base, api_key="unused", max_retries=0)
+    first = [{"role": "user", "content": "What is the tallest tower? [tag-1]"}]
+    reply = await client.chat.completions.create(model=MODEL, messages=first)  # type: ignore[arg-type]
+    said = reply.choices[0].message.content or ""
+
+    burst = {"error_rate": 1, "error_status": 503}
+    assert httpx.put(control, json=burst).json()["error_status"] == 503
+    later = [*first, {"role": "assistant", "content": said}, {"role": "user", "content": "go"}]
+    with pytest.raises(openai.InternalServerError):
+        await client.chat.completions.create(model=MODEL, messages=later)  # type: ignore[arg-type]
+    httpx.put(control, json={}).raise_for_status()
+    assert httpx.get(control).json()["error_rate"] == 0
+    await client.chat.completions.create(model=MODEL, messages=later)  # type: ignore[arg-type]
+    assert httpx.put(control, json={"error_rate": 2}).status_code == 400
+
+    # The refused request is not in the log: only what was answered, in order.
+    answered = requestlog.read(log)
+    assert [a.history for a in answered] == [[], [requestlog.digest(said)]]
+    assert answered[0].user.endswith("[tag-1]") and answered[0].answer == said
+    assert answered[0].prompt_tokens == reply.usage.prompt_tokens  # type: ignore[union-attr]
+
+
+async def test_without_control_the_faults_are_fixed(start_sim: SimFactory) -> None:
+    base = start_sim()
+    assert httpx.put(base.removesuffix("/v1") + "/_control/faults", json={}).status_code in (
+        404,
+        405,
+    )

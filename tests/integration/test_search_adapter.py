@@ -13,8 +13,16 @@ from PIL import Image
 from hypereyes.images import content_hash, search_thumbnail
 from hypereyes_cli.supervisor import wait_until
 from hypereyes_search.api import Entry
-from hypereyes_search.client import SearchClient, SearchClientError, image_bytes, image_ref, text
+from hypereyes_search.client import (
+    CONNECTION_ATTEMPTS,
+    SearchClient,
+    SearchClientError,
+    image_bytes,
+    image_ref,
+    text,
+)
 from hypereyes_search.limiter import DEFAULT_KEY as LEASES_KEY
+from tests.balancer import Balancer
 from tests.conftest import AdapterFactory
 
 
@@ -57,6 +65,28 @@ async def test_inflight_cap_holds_across_replicas_under_1000_concurrent_entries(
     assert stats["requests"] == 1000
     assert stats["peak_inflight"] <= 64
     assert stats["peak_inflight"] >= 48  # the cap is used, not just respected
+
+
+async def test_the_client_sends_a_batch_again_when_its_connection_is_reset(
+    start_adapter: AdapterFactory, serpapi_env: dict[str, str], fake_serpapi: str
+) -> None:
+    """Behind a balancer (a Service), as when a replica restarts: two connections closed
+    unanswered, then the third reaches the adapter; a batch is answered once."""
+    proc, url = start_adapter(**serpapi_env)
+    balancer = Balancer([int(url.rpartition(":")[2])])
+    with balancer.running():
+        balancer.drop_next(2)
+        async with SearchClient(balancer.url) as client:
+            response = await client.search([text("Eiffel Tower")])
+        assert response.results[0].error is None and response.results[0].items
+        assert balancer.connections == 3
+        assert fake_stats(fake_serpapi)["requests"] == 1
+
+        proc.stop()  # none answers: the client gives up, and says why
+        async with SearchClient(balancer.url) as client:
+            with pytest.raises(SearchClientError, match="unreachable"):
+                await client.search([text("Eiffel Tower")])
+        assert balancer.connections == 3 + CONNECTION_ATTEMPTS
 
 
 async def test_a_second_identical_batch_is_served_from_the_cache(

@@ -11,7 +11,7 @@ from hypereyes.errors import describe_location
 from hypereyes.openai_chat import ModelCard, ModelList, VLLMChatRequest
 from hypereyes.telemetry import mount_metrics
 from hypereyes_policy_sim import __version__
-from hypereyes_policy_sim.api import ErrorResponse
+from hypereyes_policy_sim.api import ErrorResponse, Faults
 from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_policy_sim.simulator import SimError, Simulator
 
@@ -44,6 +44,18 @@ def create_app(settings: SimSettings) -> FastAPI:
     @app.get("/health")
     async def health() -> Response:
         return Response(status_code=200)
+
+    if settings.SIM_CONTROL:
+
+        @app.get("/_control/faults")
+        async def faults() -> Faults:
+            return simulator.faults
+
+        @app.put("/_control/faults")
+        async def set_faults(faults: Faults) -> Faults:
+            """Fault bursts: the campaign raises the rates for a while, then lowers them."""
+            simulator.faults = faults
+            return faults
 
     @app.get("/v1/models")
     async def models() -> ModelList:

@@ -53,6 +53,17 @@ class SimSettings(ServiceSettings):
         0.0, description="Share of turns with neither a tool call nor an answer."
     )
     SIM_SEED: int = Field(0, description="Seed of the fault-injection and jitter draws.")
+    SIM_CONTROL: bool = Field(
+        False,
+        description="Serve `PUT /_control/faults`: the fault rates changed while it runs "
+        "(the reliability campaign's bursts). Off in any deployment.",
+    )
+    SIM_REQUEST_LOG: Path | None = Field(
+        None,
+        description="Append a JSON line per answered request (its first user message, "
+        "digests of the assistant turns it was sent, its answer and usage): the record a "
+        "client's history is checked against.",
+    )
 
     @model_validator(mode="after")
     def _check_script(self) -> "SimSettings":

@@ -26,11 +26,13 @@ from hypereyes.openai_chat import (
     completion_id,
 )
 from hypereyes_policy_sim import metrics
+from hypereyes_policy_sim.api import Faults
 from hypereyes_policy_sim.latency import timing
 from hypereyes_policy_sim.media import CacheMiss, MediaCache
 from hypereyes_policy_sim.policies import Policy, PolicyError
 from hypereyes_policy_sim.policies.heuristic import HeuristicPolicy
 from hypereyes_policy_sim.policies.script import ScriptPolicy
+from hypereyes_policy_sim.requestlog import Answered, RequestLog
 from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_policy_sim.tokens import CHARS_PER_TOKEN, prompt_tokens, text_tokens
 
@@ -56,6 +58,8 @@ class Plan:
     itl_s: float
     reasoning_s: float = 0.0
     """The hidden reasoning's tokens, after the first token and before the text."""
+    answered: Answered | None = None
+    """What the request log keeps of it, written once it has been answered."""
 
 
 def cut(text: str, request: VLLMChatRequest) -> tuple[str, FinishReason]:
@@ -83,6 +87,14 @@ class Simulator:
         self._settings = settings
         self._policy = make_policy(settings)
         self._rng = random.Random(settings.SIM_SEED)
+        self.faults = Faults(
+            error_rate=settings.SIM_ERROR_RATE,
+            error_status=settings.SIM_ERROR_STATUS,
+            slow_rate=settings.SIM_SLOW_RATE,
+            slow_ms=settings.SIM_SLOW_MS,
+            malformed_rate=settings.SIM_MALFORMED_RATE,
+        )
+        self._log = RequestLog(settings.SIM_REQUEST_LOG) if settings.SIM_REQUEST_LOG else None
         self.model = settings.SIM_SERVED_MODEL
         self._running = 0
         self._media = MediaCache(int(settings.SIM_MM_CACHE_MB * 1e6), self.model)
@@ -116,19 +128,20 @@ class Simulator:
                 f"However, you requested {prompt + wanted} tokens ({prompt} in the messages, "
                 f"{wanted} in the completion).",
             )
-        if self._draw(settings.SIM_ERROR_RATE, "error"):
-            kind = "RateLimitError" if settings.SIM_ERROR_STATUS == 429 else "InternalServerError"
-            raise SimError(settings.SIM_ERROR_STATUS, "injected fault", kind)
+        faults = self.faults
+        if self._draw(faults.error_rate, "error"):
+            kind = "RateLimitError" if faults.error_status == 429 else "InternalServerError"
+            raise SimError(faults.error_status, "injected fault", kind)
         try:  # a thread: the heuristic decodes images
             turn = await asyncio.to_thread(self._policy.next_turn, request)
         except (PolicyError, ImageError) as exc:
             raise SimError(400, str(exc)) from None
-        if self._draw(settings.SIM_MALFORMED_RATE, "malformed"):
+        if self._draw(faults.malformed_rate, "malformed"):
             turn = MALFORMED_TURN
         text, finish = cut(turn, request)
         reasoning = settings.SIM_REASONING_TOKENS
         delay = timing(settings, prompt, self._running + 1, self._rng)
-        slow_s = settings.SIM_SLOW_MS / 1000 if self._draw(settings.SIM_SLOW_RATE, "slow") else 0
+        slow_s = faults.slow_ms / 1000 if self._draw(faults.slow_rate, "slow") else 0
         usage = CompletionUsage.count(prompt, text_tokens(text) + reasoning)
         return Plan(
             text,
@@ -137,7 +150,12 @@ class Simulator:
             wait_s=delay.ttft_s + slow_s,
             itl_s=delay.itl_s,
             reasoning_s=delay.itl_s * reasoning,
+            answered=Answered.of(request.messages, text, usage) if self._log else None,
         )
+
+    def _answered(self, plan: Plan) -> None:
+        if self._log and plan.answered:
+            self._log.write(plan.answered)
 
     @contextlib.contextmanager
     def _running_request(self, plan: Plan) -> Iterator[None]:
@@ -159,6 +177,7 @@ class Simulator:
             await asyncio.sleep(plan.wait_s)
             metrics.TTFT.labels(self.model).observe(plan.wait_s)
             await asyncio.sleep(plan.itl_s * max(0, plan.usage.completion_tokens - 1))
+        self._answered(plan)
         message = AssistantMessage(content=plan.text)
         return ChatCompletion(
             model=self.model,
@@ -196,3 +215,4 @@ class Simulator:
                 )
                 yield f"data: {usage.model_dump_json(exclude_none=True)}\n\n"
             yield "data: [DONE]\n\n"
+        self._answered(plan)

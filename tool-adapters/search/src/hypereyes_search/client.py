@@ -15,6 +15,12 @@ from typing import Self
 import aiohttp
 from opentelemetry import propagate
 from pydantic import ValidationError
+from tenacity import (
+    AsyncRetrying,
+    retry_if_exception_type,
+    stop_after_attempt,
+    wait_random_exponential,
+)
 
 from hypereyes.http_session import HttpSession
 from hypereyes_search.api import (
@@ -53,6 +59,11 @@ def image_ref(sha256: str) -> ImageEntry:
 
 CONNECTIONS = 100
 """Batches in flight at once to the adapter (each waits there for the upstream cap)."""
+CONNECTION_ATTEMPTS = 5
+"""Tries of a batch whose connection failed (refused, reset, closed before the answer):
+a replica restarting or replaced behind its Service. Searching is a read, so trying again
+is safe; a batch that timed out is not tried again."""
+RETRY_BACKOFF_S = 0.2
 
 
 class SearchClient:
@@ -72,9 +83,16 @@ class SearchClient:
         body = request.model_dump_json(exclude_none=True)
         headers = {"content-type": "application/json"}
         propagate.inject(headers)
+        retrying = AsyncRetrying(
+            stop=stop_after_attempt(CONNECTION_ATTEMPTS),
+            wait=wait_random_exponential(multiplier=RETRY_BACKOFF_S, max=2),
+            retry=retry_if_exception_type(aiohttp.ClientConnectionError),
+            reraise=True,
+        )
         try:
-            async with self._http().post(self._url, data=body, headers=headers) as response:
-                status, content = response.status, await response.read()
+            async for attempt in retrying:
+                with attempt:
+                    status, content = await self._post(body, headers)
         except (aiohttp.ClientError, TimeoutError) as exc:
             raise SearchClientError(f"search adapter unreachable: {exc!r}") from exc
         if status != 200:
@@ -83,6 +101,10 @@ class SearchClient:
             return SearchResponse.model_validate_json(content)
         except ValidationError as exc:
             raise SearchClientError(f"search adapter sent an invalid response: {exc}") from exc
+
+    async def _post(self, body: str, headers: dict[str, str]) -> tuple[int, bytes]:
+        async with self._http().post(self._url, data=body, headers=headers) as response:
+            return response.status, await response.read()
 
     async def aclose(self) -> None:
         await self._http.aclose()
