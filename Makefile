@@ -13,7 +13,7 @@ SCRIPT ?= ask
 PROFILE ?= h100
 LOADTEST_ARGS ?=
 
-.PHONY: up test test-slow test-vllm coverage lint bench env prometheus k6 loadtest
+.PHONY: up test test-slow test-vllm coverage lint bench env prometheus k6 loadtest chaos
 
 $(UV):
 	$(PYTHON) -m venv .tools
@@ -60,6 +60,15 @@ prometheus:
 	  export DEBIAN_FRONTEND=noninteractive; \
 	  apt-get install -y -qq --no-install-recommends prometheus >/dev/null 2>&1 || \
 	  { apt-get update -qq && apt-get install -y -qq --no-install-recommends prometheus; }; }
+
+# The reliability campaign: the stack under random kills, pauses, restarts and upstream
+# faults, its history checked (docs/testing.md#the-reliability-campaign).
+# make chaos [SEEDS=1,2,3] [CHAOS_ARGS="--ci"]
+SEEDS ?= 1,2,3
+CHAOS_ARGS ?=
+
+chaos: env
+	.venv/bin/python -m tests.chaos --seeds $(SEEDS) $(CHAOS_ARGS)
 
 # The whole stack with a latency profile, a real Prometheus, and k6: loadtests/README.md.
 loadtest: env prometheus $(K6)

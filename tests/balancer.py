@@ -46,6 +46,8 @@ class Balancer:
         up_reader, up_writer = upstream
         try:
             await asyncio.gather(_pipe(reader, up_writer), _pipe(up_reader, writer))
+        except asyncio.CancelledError:  # the balancer stops: its connections end with it
+            writer.transport.abort()
         finally:
             writer.close()
             up_writer.close()
@@ -68,6 +70,11 @@ class Balancer:
             started.set()
             async with server:
                 await stop.wait()
+            # The connections still open end with it, before its loop closes.
+            others = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in others:
+                task.cancel()
+            await asyncio.gather(*others, return_exceptions=True)
 
         thread = threading.Thread(target=loop.run_until_complete, args=(main(),), daemon=True)
         thread.start()

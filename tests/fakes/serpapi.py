@@ -243,6 +243,22 @@ def _delay_ms(engine: str) -> float:
     )
 
 
+async def _wait_unless_gone(request: Request, seconds: float) -> bool:
+    """Sleep, unless the client hangs up first (a caller's timeout): False then, and the
+    search stops counting as in flight, as a server's does when its client is gone."""
+
+    async def gone() -> None:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+
+    waiting = asyncio.ensure_future(asyncio.sleep(seconds))
+    watching = asyncio.ensure_future(gone())
+    done, _ = await asyncio.wait({waiting, watching}, return_when=asyncio.FIRST_COMPLETED)
+    waiting.cancel()
+    watching.cancel()
+    return waiting in done
+
+
 async def _fetch_image(url: str) -> bytes | None:
     """Download the image like SerpAPI does; None when it is unreachable, non-200 or empty."""
     try:
@@ -464,8 +480,8 @@ async def search(request: Request) -> JSONResponse:
             early = _injected_failure()
 
         delay_ms = _delay_ms(engine)
-        if delay_ms > 0:
-            await asyncio.sleep(delay_ms / 1000)
+        if delay_ms > 0 and not await _wait_unless_gone(request, delay_ms / 1000):
+            return _error(499, "the client went away")  # nobody reads it
         if early is not None:
             return early
 

@@ -176,13 +176,14 @@ def test_failures_drawn_from_several_statuses_and_hangs(client: httpx.Client) ->
     statuses = {_search(client, q=f"q{i}").status_code for i in range(40)}
     assert statuses == {429, 503}  # 2^-39 that one of them is never drawn
 
-    client.post("/_control/config", json={"error_rate": 0, "hang_rate": 1, "hang_ms": 1000})
+    client.post("/_control/config", json={"error_rate": 0, "hang_rate": 1, "hang_ms": 30_000})
     with pytest.raises(httpx.ReadTimeout):
         client.get("/search.json", params={"api_key": KEY, "q": "hangs"}, timeout=0.3)
     client.post("/_control/config", json={"hang_rate": 0})
-    deadline = time.monotonic() + 5  # the hung search ends on its own, after its second
+    deadline = time.monotonic() + 5  # the caller gone, its search is no longer in flight
     while client.get("/_control/stats").json()["inflight"] and time.monotonic() < deadline:
-        time.sleep(0.05)
+        time.sleep(0.02)
+    assert client.get("/_control/stats").json()["inflight"] == 0
     assert _search(client, q="answers").status_code == 200
     assert client.post("/_control/config", json={"fail_statuses": [200]}).status_code == 400
 

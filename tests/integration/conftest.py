@@ -66,7 +66,7 @@ class EngineFactory(Protocol):
         policy: str | httpx.AsyncClient,
         search: str | httpx.AsyncClient | None = None,
         *,
-        retries: int = 0,
+        retry_s: float = 0,
         media_by_uuid: bool = True,
     ) -> Engine: ...
 
@@ -82,13 +82,13 @@ async def engine_for(adapter_app: httpx.AsyncClient) -> AsyncIterator[EngineFact
         policy: str | httpx.AsyncClient,
         search: str | httpx.AsyncClient | None = None,
         *,
-        retries: int = 0,
+        retry_s: float = 0,
         media_by_uuid: bool = True,
     ) -> Engine:
         policy_url = policy if isinstance(policy, str) else str(policy.base_url)
         settings = OrchestratorSettings(
             POLICY_URL=policy_url,
-            POLICY_MAX_RETRIES=retries,
+            POLICY_RETRY_S=retry_s,
             POLICY_BACKOFF_S=0.01,
             POLICY_MEDIA_BY_UUID=media_by_uuid,
         )

@@ -199,7 +199,7 @@ async def test_policy_unavailable_and_cancellation(
     engine_for: EngineFactory, sim_app: SimFactory
 ) -> None:
     closed_port = f"http://127.0.0.1:{free_port()}/v1"
-    down = await engine_for(closed_port, retries=1).run("Q?", [])
+    down = await engine_for(closed_port, retry_s=0.05).run("Q?", [])
     assert down.status == "failed" and down.error is not None and "unreachable" in down.error
     cancelled = await engine_for(await sim_app()).run("Q?", [], cancel=_set_event())
     assert cancelled.status == "cancelled" and cancelled.trajectory == []

@@ -77,7 +77,7 @@ def workers(
             "REDIS_URL": redis_url,
             "POLICY_URL": policy_url,
             "SEARCH_URL": adapter,
-            "POLICY_MAX_RETRIES": "0",
+            "POLICY_RETRY_S": "0",
             "ORCH_HEARTBEAT_S": "0.2",
             "ORCH_VISIBILITY_TIMEOUT_S": "2",
             **{k: str(v) for k, v in env.items()},

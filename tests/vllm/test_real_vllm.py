@@ -95,7 +95,7 @@ async def engine(vllm_url: str, adapter: str) -> AsyncIterator[Any]:
             POLICY_URL=f"{url}/v1",
             POLICY_MEDIA_BY_UUID=media_by_uuid,
             POLICY_MODEL=MODEL,
-            POLICY_MAX_RETRIES=0,
+            POLICY_RETRY_S=0,
             POLICY_TIMEOUT_S=120,
             POLICY_CONSTRAINED_DECODING="actions" if constrained else "off",
             POLICY_CONSTRAINED_MAX_CHARS=max_chars,

@@ -15,7 +15,7 @@ import aiohttp
 from opentelemetry import trace
 from pydantic import ValidationError
 from pydantic_core import to_json
-from tenacity import AsyncRetrying, retry_if_exception, stop_after_attempt, wait_random_exponential
+from tenacity import AsyncRetrying, retry_if_exception, stop_after_delay, wait_random_exponential
 
 from hypereyes.http_session import HttpSession
 from hypereyes.openai_chat import ChatCompletion, OpenAIErrorResponse, StructuredOutputs
@@ -131,8 +131,9 @@ class PolicyClient:
         """The request, retried on what may pass (429, 5xx, timeouts, connection errors)."""
         content = b"".join((b'{"messages":', *body.pieces(), b",", params, b"}"))
         metrics.POLICY_REQUEST_BYTES.observe(len(content))
+        started = time.monotonic()
         retrying = AsyncRetrying(
-            stop=stop_after_attempt(self._settings.POLICY_MAX_RETRIES + 1),
+            stop=stop_after_delay(self._settings.POLICY_RETRY_S),
             wait=wait_random_exponential(multiplier=self._settings.POLICY_BACKOFF_S, max=10),
             retry=retry_if_exception(lambda e: isinstance(e, _Retryable)),
             reraise=True,
@@ -142,10 +143,15 @@ class PolicyClient:
                 with attempt:
                     completion = await self._post(content)
         except _Retryable as exc:
-            raise PolicyUnavailable(str(exc)) from None
+            raise PolicyUnavailable(self._gave_up(exc, started)) from None
         metrics.POLICY_IMAGES.labels("data").inc(body.data_images)
         metrics.POLICY_IMAGES.labels("uuid").inc(body.uuid_images)
         return completion
+
+    def _gave_up(self, exc: _Retryable, started: float) -> str:
+        if not self._settings.POLICY_RETRY_S:
+            return str(exc)
+        return f"{exc}; tried again for {time.monotonic() - started:.0f} s (POLICY_RETRY_S)"
 
     def _grammar(self, last: bool) -> StructuredOutputs | None:
         """The action grammar (answer-only when the answer is due) under constrained decoding."""

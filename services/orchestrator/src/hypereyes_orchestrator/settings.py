@@ -27,8 +27,11 @@ class OrchestratorSettings(RunStoreSettings):
     POLICY_TIMEOUT_S: Annotated[float, Field(gt=0)] = Field(
         120.0, description="Timeout of one policy call."
     )
-    POLICY_MAX_RETRIES: Annotated[int, Field(ge=0, le=10)] = Field(
-        3, description="Retries of a policy call on 429, 5xx, timeouts and connection errors."
+    POLICY_RETRY_S: Annotated[float, Field(ge=0, le=3600)] = Field(
+        60.0,
+        description="How long a policy call is tried again on 429, 5xx, timeouts and "
+        "connection errors (the policy restarting, or shedding load) before its run fails; "
+        "0: never. The run's own timeout still holds.",
     )
     POLICY_BACKOFF_S: Annotated[float, Field(gt=0)] = Field(
         0.5, description="First policy retry's backoff; doubles, with full jitter."

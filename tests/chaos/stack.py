@@ -1,0 +1,183 @@
+"""The campaign's stack, every part a real process on this machine, each replica in a slot
+a fault can take down and bring back: Redis on its append-only file, the fake SerpAPI
+failing a fifth of its searches, two search-adapter replicas behind a balancer (their
+Service), policy-sim with its fault control and request log, three workers and two
+gateway replicas, each gateway on a port of its own (clients go to one, then the other)."""
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+from hypereyes_cli.supervisor import Process, RedisServer, free_port
+from hypereyes_gateway.auth import digest
+from tests.balancer import Balancer
+from tests.procs import (
+    start_fake_serpapi,
+    start_gateway,
+    start_policy_sim,
+    start_search_adapter,
+    start_worker,
+)
+
+API_KEY = "hx-chaos-key"
+FAKE_SERPAPI_KEY = "test-key"  # what tests/fakes/serpapi.py accepts by default
+WORKERS = 3
+ADAPTERS = 2
+GATEWAYS = 2
+VISIBILITY_TIMEOUT_S = 3.0
+SEARCH_CAP = 16
+"""The adapters' global cap on upstream searches in flight, set low (64 in a deployment)
+so that the campaign's load presses on it while adapters die holding its leases."""
+SERPAPI_FAULTS = {
+    "error_rate": 0.2,
+    "fail_statuses": [429, 500, 502, 503],
+    "hang_rate": 0.02,
+    "hang_ms": 3000,  # past the adapter's SERPAPI_TIMEOUT_S: a timeout, then a retry
+    "latency_ms": 200,
+    "jitter_ms": 400,
+}
+POLICY_TIMEOUT_S = 4.0
+"""Below the slow answers of a burst (6 s): those time out and are asked again."""
+TTFT_MS = 1500
+"""A turn lasts 0.75-2.25 s, a run about 5 s or more: faults land mid-run, on many runs."""
+
+
+@dataclass
+class Slot:
+    """One replica: what starts it (on the same port each time, but workers), the process."""
+
+    name: str
+    port: int
+    process: Process | None = None
+    starts: int = 0
+
+
+@dataclass
+class ChaosStack:
+    folder: Path
+    redis: RedisServer
+    fake_serpapi: str = ""
+    policy: str = ""
+    balancer: Balancer | None = None
+    workers: list[Slot] = field(default_factory=list)
+    adapters: list[Slot] = field(default_factory=list)
+    gateways: list[Slot] = field(default_factory=list)
+    _others: list[Process] = field(default_factory=list)
+
+    @property
+    def request_log(self) -> Path:
+        return self.folder / "policy-answered.jsonl"
+
+    @property
+    def gateway_urls(self) -> list[str]:
+        return [f"http://127.0.0.1:{slot.port}" for slot in self.gateways]
+
+    def _common(self) -> dict[str, str]:
+        return {"REDIS_URL": self.redis.url}
+
+    async def start_worker(self, slot: Slot) -> None:
+        assert self.balancer is not None
+        slot.starts += 1
+        env = {
+            **self._common(),
+            "POLICY_URL": f"{self.policy}/v1",
+            "SEARCH_URL": self.balancer.url,
+            "ORCH_VISIBILITY_TIMEOUT_S": str(VISIBILITY_TIMEOUT_S),
+            "ORCH_HEARTBEAT_S": "0.5",
+            "ORCH_DRAIN_TIMEOUT_S": "5",
+            "POLICY_TIMEOUT_S": str(POLICY_TIMEOUT_S),
+            "POLICY_BACKOFF_S": "0.2",
+            "ORCH_WORKER_NAME": f"{slot.name}-{slot.starts}",
+        }
+        # A replacement worker is a new pod: a new name, a new port.
+        slot.port = free_port()
+        slot.process, _ = await asyncio.to_thread(start_worker, env, slot.port)
+
+    async def start_adapter(self, slot: Slot) -> None:
+        assert self.balancer is not None
+        slot.starts += 1
+        env = {
+            **self._common(),
+            "SEARCH_BACKEND": "serpapi",
+            "SERPAPI_API_KEY": FAKE_SERPAPI_KEY,
+            "SERPAPI_BASE_URL": self.fake_serpapi,
+            "SERPAPI_TIMEOUT_S": "1.5",
+            "SERPAPI_BACKOFF_S": "0.05",
+            "SERPAPI_BACKOFF_MAX_S": "1",
+            "SEARCH_MAX_INFLIGHT": str(SEARCH_CAP),
+            "SEARCH_URL_SIGNING_KEY": "chaos-signing-key",
+            # SerpAPI fetches the crops from the public address: the Service, any replica.
+            "PUBLIC_BASE_URL": self.balancer.url,
+        }
+        slot.process, _ = await asyncio.to_thread(start_search_adapter, env, slot.port)
+
+    async def start_gateway(self, slot: Slot) -> None:
+        slot.starts += 1
+        env = {
+            **self._common(),
+            "HYPEREYES_API_KEYS": digest(API_KEY),
+            "GATEWAY_RATE_LIMIT_RPM": "100000",
+            "GATEWAY_MAX_CONCURRENT_RUNS": "100000",
+        }
+        slot.process, _ = await asyncio.to_thread(start_gateway, env, slot.port)
+
+    async def start_redis(self) -> None:
+        await asyncio.to_thread(self.redis.start)
+
+    def stop(self) -> None:
+        for slot in [*self.gateways, *self.workers, *self.adapters]:
+            if slot.process is not None:
+                slot.process.stop()
+        for proc in reversed(self._others):
+            proc.stop()
+        self.redis.stop()
+
+    async def set_policy_faults(self, **faults: float) -> None:
+        async with httpx.AsyncClient() as client:
+            response = await client.put(f"{self.policy}/_control/faults", json=faults)
+            response.raise_for_status()
+
+    async def serpapi_stats(self) -> dict[str, object]:
+        async with httpx.AsyncClient() as client:
+            stats: dict[str, object] = (
+                await client.get(f"{self.fake_serpapi}/_control/stats")
+            ).json()
+            return stats
+
+
+@contextlib.asynccontextmanager
+async def chaos_stack(folder: Path, seed: int) -> AsyncIterator[ChaosStack]:
+    stack = ChaosStack(folder, RedisServer(folder / "redis"))
+    try:
+        await stack.start_redis()
+        fake, stack.fake_serpapi = await asyncio.to_thread(start_fake_serpapi)
+        stack._others.append(fake)
+        async with httpx.AsyncClient() as client:
+            response = await client.post(
+                f"{stack.fake_serpapi}/_control/config", json=SERPAPI_FAULTS
+            )
+            response.raise_for_status()
+        sim_env = {
+            "SIM_CONTROL": "true",
+            "SIM_REQUEST_LOG": str(stack.request_log),
+            "SIM_TTFT_MS": str(TTFT_MS),
+            "SIM_JITTER": "0.5",
+            "SIM_SEED": str(seed),
+        }
+        sim, stack.policy = await asyncio.to_thread(start_policy_sim, sim_env)
+        stack._others.append(sim)
+        stack.adapters = [Slot(f"adapter-{i + 1}", free_port()) for i in range(ADAPTERS)]
+        stack.balancer = Balancer([slot.port for slot in stack.adapters])
+        with stack.balancer.running():
+            await asyncio.gather(*(stack.start_adapter(slot) for slot in stack.adapters))
+            stack.workers = [Slot(f"worker-{i + 1}", 0) for i in range(WORKERS)]
+            await asyncio.gather(*(stack.start_worker(slot) for slot in stack.workers))
+            stack.gateways = [Slot(f"gateway-{i + 1}", free_port()) for i in range(GATEWAYS)]
+            await asyncio.gather(*(stack.start_gateway(slot) for slot in stack.gateways))
+            yield stack
+    finally:
+        stack.stop()
