@@ -309,4 +309,4 @@ def _percentiles(values: list[float]) -> str:
 
 
 def _outcomes(client: Client) -> str:
-    return ", ".join(a.outcome or "?" for a in client.attempts)
+    return ", ".join(f"{a.outcome or '?'} at {a.at_s:.1f} s" for a in client.attempts)

@@ -22,6 +22,7 @@ import openai
 
 from loadtests.mosaics import build
 from tests.chaos.stack import API_KEY
+from tests.sse import frames
 
 ClientKind = Literal["sync", "sse", "chat"]
 KIND_WEIGHTS: dict[ClientKind, float] = {"sync": 0.35, "sse": 0.4, "chat": 0.25}
@@ -32,7 +33,10 @@ TEXT_QUESTIONS = (
     "When was the Eiffel Tower built?",
 )
 TAG = re.compile(r"\[chaos (\d{4})/(\d+)\]")
-MAX_ATTEMPTS = 8
+MAX_ATTEMPTS = 10
+"""With backoff doubling from BACKOFF_S to 4 s: a client rides out about 25 s with no
+gateway answering (both replicas down at once, as when their restarts overlap)."""
+BACKOFF_S = 0.25
 MAX_RESUMES = 30
 RUN_TIMEOUT_S = 240.0
 HTTP_TIMEOUT = httpx.Timeout(RUN_TIMEOUT_S + 30, connect=3.0)
@@ -56,6 +60,9 @@ class Ask:
 class Attempt:
     tag: str
     gateway: int
+    at_s: float = 0.0
+    """When it began, from the campaign's start."""
+    number: int = 0
     run_id: str | None = None
     http_status: int | None = None
     outcome: str = ""
@@ -138,7 +145,9 @@ class Driver:
         await asyncio.sleep(max(0.0, self._started + ask.at_s - time.monotonic()))
         began = time.monotonic()
         for number in range(MAX_ATTEMPTS):
-            attempt = Attempt(tag(ask.number, number), (ask.number + number) % len(self._gateways))
+            gateway = (ask.number + number) % len(self._gateways)
+            at_s = time.monotonic() - self._started
+            attempt = Attempt(tag(ask.number, number), gateway, at_s, number)
             client.attempts.append(attempt)
             wait_s = await self._attempt(ask, attempt)
             if wait_s is None:
@@ -163,7 +172,7 @@ class Driver:
             attempt.outcome = f"connection: {type(exc).__name__}"
             if attempt.run_id is not None and ask.kind == "sse":
                 return await self._resume(attempt)
-            return 0.3
+            return min(BACKOFF_S * 2.0**attempt.number, 4.0)
 
     def _body(self, ask: Ask, attempt: Attempt, *, stream: bool) -> dict[str, object]:
         images = [{"data": ask.image_b64}] if ask.image_b64 else []
@@ -225,7 +234,7 @@ class Driver:
                 await response.aread()
                 return self._refused(attempt, response.status_code, response.headers)
             attempt.http_status = 200
-            if await self._follow(attempt, _frames(response)):
+            if await self._follow(attempt, frames(response)):
                 return None
         return await self._resume(attempt)
 
@@ -243,7 +252,7 @@ class Driver:
                         attempt.outcome = f"resume refused {response.status_code}"
                         if response.status_code not in (429, 503) and response.status_code < 500:
                             return None  # the run is gone (404): the checker counts it
-                    elif await self._follow(attempt, _frames(response)):
+                    elif await self._follow(attempt, frames(response)):
                         return None
             except httpx.TransportError as exc:
                 attempt.outcome = f"connection: {type(exc).__name__}"
@@ -271,20 +280,3 @@ class Driver:
 
 def _chat_status(finish_reason: str | None) -> str:
     return "completed" if finish_reason == "stop" else f"finish_reason {finish_reason}"
-
-
-async def _frames(response: httpx.Response) -> AsyncIterator[tuple[str, str, str]]:
-    """Server-sent events as (event, id, data); comments (keep-alives) skipped."""
-    event = event_id = ""
-    data: list[str] = []
-    async for line in response.aiter_lines():
-        if not line:
-            if data or event:
-                yield event, event_id, "\n".join(data)
-            event, event_id, data = "", "", []
-        elif line.startswith("event:"):
-            event = line[6:].strip()
-        elif line.startswith("id:"):
-            event_id = line[3:].strip()
-        elif line.startswith("data:"):
-            data.append(line[5:].removeprefix(" "))

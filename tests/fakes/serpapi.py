@@ -243,13 +243,34 @@ def _delay_ms(engine: str) -> float:
     )
 
 
-async def _wait_unless_gone(request: Request, seconds: float) -> bool:
+SETTLE_HOPS = 3
+"""Turns of the event loop a new search waits before it counts: a disconnect that came in
+the same batch of I/O is then counted out before it (see `_wait_unless_gone`)."""
+
+
+class _Flight:
+    """One search in flight, from its start until its answer or its caller hanging up."""
+
+    def __init__(self) -> None:
+        self._open = True
+        STATS.inflight += 1
+        STATS.peak_inflight = max(STATS.peak_inflight, STATS.inflight)
+
+    def end(self) -> None:
+        if self._open:
+            self._open = False
+            STATS.inflight -= 1
+
+
+async def _wait_unless_gone(request: Request, seconds: float, flight: _Flight) -> bool:
     """Sleep, unless the client hangs up first (a caller's timeout): False then, and the
-    search stops counting as in flight, as a server's does when its client is gone."""
+    search stops counting as in flight at once, as a server's does when its client is
+    gone."""
 
     async def gone() -> None:
         while (await request.receive())["type"] != "http.disconnect":
             pass
+        flight.end()
 
     waiting = asyncio.ensure_future(asyncio.sleep(seconds))
     watching = asyncio.ensure_future(gone())
@@ -461,13 +482,16 @@ async def search(request: Request) -> JSONResponse:
     param = ENGINE_PARAM.get(engine)
     value = params.get(param, "") if param else ""
 
-    # All accounting and decisions happen before the first await (atomic under asyncio).
+    # A caller that timed out, hung up and tried again is one search in flight, not two:
+    # the disconnects that reached the server with this request are counted out first.
+    for _ in range(SETTLE_HOPS):
+        await asyncio.sleep(0)
+    # All accounting and decisions happen before the next await (atomic under asyncio).
+    flight = _Flight()
     STATS.requests += 1
     STATS.by_engine[engine] += 1
     if value:
         STATS.queries.append(value)
-    STATS.inflight += 1
-    STATS.peak_inflight = max(STATS.peak_inflight, STATS.inflight)
     try:
         early: JSONResponse | None = None
         if params.get("api_key") != os.environ.get("FAKE_SERPAPI_KEY", "test-key"):
@@ -480,7 +504,7 @@ async def search(request: Request) -> JSONResponse:
             early = _injected_failure()
 
         delay_ms = _delay_ms(engine)
-        if delay_ms > 0 and not await _wait_unless_gone(request, delay_ms / 1000):
+        if delay_ms > 0 and not await _wait_unless_gone(request, delay_ms / 1000, flight):
             return _error(499, "the client went away")  # nobody reads it
         if early is not None:
             return early
@@ -496,7 +520,7 @@ async def search(request: Request) -> JSONResponse:
             return JSONResponse(_google_lens(params, started, data))
         return JSONResponse(_google_reverse_image(params, started, data))
     finally:
-        STATS.inflight -= 1
+        flight.end()
 
 
 async def control_config(request: Request) -> JSONResponse:

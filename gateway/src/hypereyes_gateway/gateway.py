@@ -152,12 +152,15 @@ class Gateway:
 
     async def events(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
         await self.info(key_id, run_id)
-        async for event in self._runs.events(run_id, after):
-            yield event
+        try:
+            async for event in self._runs.events(run_id, after):
+                yield event
+        except RunNotFound:
+            raise _lost(run_id) from None
 
     async def finished(self, key_id: str, run_id: str) -> RunInfo:
         """Follow a run to its end (the caller bounds the wait) and free its slot."""
-        async for _ in self._runs.events(run_id):
+        async for _ in self.events(key_id, run_id):
             pass
         await self._limits.end_run(key_id, run_id)
         return await self.info(key_id, run_id)
@@ -301,4 +304,16 @@ def _admit(decision: Decision, reason: str, what: str) -> None:
         f"over this key's limit of {what}; retry in {decision.retry_after_s} s",
         headers={"Retry-After": str(decision.retry_after_s)},
         reason=reason,
+    )
+
+
+def _lost(run_id: str) -> ApiError:
+    """A run followed whose record vanished: Redis restarted without its last writes (a
+    crash of its machine), or it expired. Nothing more will come of it."""
+    metrics.LOST.inc()
+    return ApiError(
+        503,
+        f"the run {run_id} is gone from the service's store (it lost its last writes in a "
+        "restart): it will not finish; submit the question again",
+        headers={"Retry-After": "1"},
     )

@@ -19,6 +19,11 @@ REJECTED = Counter(
     ["reason"],
 )
 RUNS = Counter("hypereyes_gateway_runs_submitted_total", "Runs queued, by entry point.", ["api"])
+LOST = Counter(
+    "hypereyes_gateway_runs_lost_total",
+    "Runs a client waited on whose record vanished from the store (Redis lost its last "
+    "writes, or the run expired): the client was told to ask again.",
+)
 STREAMS = Gauge(
     "hypereyes_gateway_streams_active",
     "Server-Sent Event streams open.",

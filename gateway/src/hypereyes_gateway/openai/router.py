@@ -103,10 +103,8 @@ async def _stream(
             text = steps.describe(event)
             if text:
                 yield _frame(completion.chunk(Delta(reasoning_content=text)))
-    except (TooSlow, RedisError) as exc:  # the stream has begun: the error is its last event
-        why = "read too slowly" if isinstance(exc, TooSlow) else "lost the service's store"
-        message = f"the stream {why}; the run goes on: read it at /v1/runs/{run_id}"
-        error = OpenAIError(message=message, type="server_error")
+    except (TooSlow, RedisError, ApiError) as exc:  # begun: the error is its last event
+        error = OpenAIError(message=_cut_off(run_id, exc), type="server_error")
         yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
         yield sse.done()
         return
@@ -124,6 +122,13 @@ async def _stream(
     if usage:
         yield _frame(completion.usage_chunk(result))
     yield sse.done()
+
+
+def _cut_off(run_id: str, exc: Exception) -> str:
+    if isinstance(exc, ApiError):  # the run is gone
+        return exc.message
+    why = "read too slowly" if isinstance(exc, TooSlow) else "lost the service's store"
+    return f"the stream {why}; the run goes on: read it at /v1/runs/{run_id}"
 
 
 def _frame(data: Chunk | OpenAIErrorResponse, *, exclude_none: bool = False) -> bytes:

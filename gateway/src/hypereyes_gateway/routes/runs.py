@@ -10,6 +10,7 @@ from redis.exceptions import RedisError
 from hypereyes_gateway import metrics, sse
 from hypereyes_gateway.api import AskResponse
 from hypereyes_gateway.deps import GatewayDep, KeyId
+from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openapi import errors, run_event_stream
 from hypereyes_orchestrator.client import TooSlow
@@ -87,6 +88,8 @@ async def stream(
             yield sse.frame(event.type, finished, id=event.id)
     except (TooSlow, RedisError) as exc:  # the stream has begun: its last event says so
         yield sse.frame(STREAM_ERROR, _cut_off(run_id, exc))
+    except ApiError as exc:  # the run is gone: nothing to resume
+        yield sse.frame(STREAM_ERROR, {"message": exc.message, "run_id": run_id})
     finally:
         metrics.STREAMS.dec()
 

@@ -141,7 +141,9 @@ class EventHub:
                     if batch.ended:
                         return
                     last, more = batch.last, batch.more
-                if last == after and await self._ended_before(run_id):
+                # Checked at the start and after every reconnection to Redis: a Redis that
+                # lost the run's record (restarted without its last writes) ends the wait.
+                if await self._ended(run_id) and last == after:
                     return
                 async for event in self._live(follower, last):
                     last = event.id
@@ -151,12 +153,13 @@ class EventHub:
         finally:
             self._leave(name, follower)
 
-    async def _ended_before(self, run_id: str) -> bool:
-        """Nothing past `after` in the stream: True when no more will come either."""
+    async def _ended(self, run_id: str) -> bool:
+        """Whether the run has ended (with nothing past `after` in its stream: its
+        `run.finished` is behind `after`); RunNotFound when its record is gone."""
         status = await self._store.status(run_id)
         if status is None:
             raise RunNotFound(run_id)
-        return status in FINAL_STATUSES  # its run.finished is behind `after`
+        return status in FINAL_STATUSES
 
     async def _live(self, follower: _Follower, last: str) -> AsyncIterator[RunEvent]:
         """The channel's events past `last`, until a resync is asked for."""

@@ -25,13 +25,13 @@ speak to it.
 
 import json
 import re
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 from redis.asyncio import Redis
-from redis.exceptions import ResponseError
+from redis.exceptions import ConnectionError, ResponseError
 
 from hypereyes.redis_client import LUA_NOW_MS
 from hypereyes_orchestrator.api import FINAL_STATUSES, RunInfo, RunRequest, RunResult
@@ -363,11 +363,15 @@ class RunStore:
 
     async def info(self, run_id: str) -> RunInfo:
         key = run_key(run_id)
-        async with self.redis.pipeline(transaction=True) as pipe:
-            pipe.hmget(key, _FIELDS)
-            pipe.hexists(key, "cancel")
-            pipe.hget(key, "result")
-            fields, cancel, result = await pipe.execute()
+
+        async def read() -> list[Any]:
+            async with self.redis.pipeline(transaction=True) as pipe:
+                pipe.hmget(key, _FIELDS)
+                pipe.hexists(key, "cancel")
+                pipe.hget(key, "result")
+                return await pipe.execute()
+
+        fields, cancel, result = await _read(read)
         values = dict(zip(_FIELDS, fields, strict=True))
         if values["request"] is None:
             raise RunNotFound(run_id)
@@ -387,13 +391,14 @@ class RunStore:
 
     async def status(self, run_id: str) -> str | None:
         """`queued`, `running`, a final status, or None: no such run."""
-        status = await self.redis.hget(run_key(run_id), "status")
+        status = await _read(lambda: self.redis.hget(run_key(run_id), "status"))
         return _text(status) if status is not None else None
 
     async def events(self, run_id: str, after: str) -> EventBatch:
         """The run's events after the id `after` now in its stream (one read's worth: see
         `more`); it waits for none (following is `follow`'s)."""
-        reply: Any = await self.redis.xread({events_key(run_id): after}, count=EVENTS_PER_READ)
+        stream: dict[Any, Any] = {events_key(run_id): after}
+        reply: Any = await _read(lambda: self.redis.xread(stream, count=EVENTS_PER_READ))
         entries = reply[0][1] if reply else []
         events: list[RunEvent] = []
         last = after
@@ -639,6 +644,20 @@ class RunStore:
         )
         if not pending:
             await self.redis.xgroup_delconsumer(STREAM, GROUP, worker)
+
+
+T = TypeVar("T")
+
+
+async def _read(read: Callable[[], Awaitable[T]]) -> T:
+    """A read, again on a fresh connection when the first found its connection dead (every
+    pooled one is, after Redis restarts): a follower catching up after the restart then
+    reads, rather than failing. Reads only — a write may have been done before its
+    connection died, and must not be done twice."""
+    try:
+        return await read()
+    except ConnectionError:
+        return await read()
 
 
 def dumps(data: Any) -> str:

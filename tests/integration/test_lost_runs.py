@@ -1,0 +1,85 @@
+"""What a client waiting on a run sees when Redis loses the run's record: its machine
+crashed, and Redis came back without the last writes (here, without any). The client is
+told so at once — a 503 to ask again, or a stream's last event — and nothing hangs."""
+
+import asyncio
+import json
+import shutil
+from pathlib import Path
+
+import httpx
+import redis.asyncio as aioredis
+
+from hypereyes_cli.supervisor import RedisServer
+from hypereyes_gateway.auth import digest
+from tests.procs import (
+    Processes,
+    start_gateway,
+    start_policy_sim,
+    start_search_adapter,
+    start_worker,
+)
+from tests.sse import frames
+from tests.waits import eventually
+
+KEY = "hx-lost-runs-key"
+QUESTION = "When was the Eiffel Tower built?"
+
+
+async def running(url: str, count: int) -> bool:
+    client = aioredis.Redis.from_url(url)
+    try:
+        keys = [k async for k in client.scan_iter("hx:run:*") if k.count(b":") == 2]
+        statuses = [await client.hget(key, "status") for key in keys]
+        return statuses.count(b"running") >= count
+    finally:
+        await client.aclose()
+
+
+async def test_a_client_waiting_on_a_run_whose_record_is_lost_is_told_to_ask_again(
+    tmp_path: Path, processes: Processes
+) -> None:
+    server = RedisServer(tmp_path / "redis")
+    server.start()
+    try:
+        env = {"REDIS_URL": server.url}
+        _, adapter = processes.keep(start_search_adapter(env))
+        _, sim = processes.keep(start_policy_sim({"SIM_TTFT_MS": "2000"}))  # runs of ~6 s
+        worker = {
+            **env,
+            "POLICY_URL": f"{sim}/v1",
+            "SEARCH_URL": adapter,
+            "ORCH_HEARTBEAT_S": "0.2",
+        }
+        processes.keep(start_worker(worker))
+        _, gateway = processes.keep(start_gateway({**env, "HYPEREYES_API_KEYS": digest(KEY)}))
+        headers = {"Authorization": f"Bearer {KEY}"}
+        async with httpx.AsyncClient(base_url=gateway, headers=headers, timeout=60) as http:
+            sync = asyncio.create_task(http.post("/v1/ask", json={"question": QUESTION}))
+            body = {"question": QUESTION, "options": {"stream": True}}
+            async with http.stream("POST", "/v1/ask", json=body) as stream:
+                events = frames(stream)
+                event, _, data = await anext(events)
+                assert event == "run.queued"
+                run_id = json.loads(data)["id"]
+                await eventually(lambda: running(server.url, 2), timeout_s=20, what="2 runs")
+
+                server.kill()  # the machine crashed; Redis comes back with nothing
+                shutil.rmtree(server.folder)
+                server.start()
+
+                rest = [(e, d) async for e, _, d in events]
+            assert rest[-1][0] == "stream.error", rest
+            assert "gone from the service's store" in json.loads(rest[-1][1])["message"]
+            answer = await asyncio.wait_for(sync, timeout=30)
+            assert answer.status_code == 503 and answer.headers["retry-after"] == "1"
+            assert "submit the question again" in answer.json()["error"]["message"]
+            assert (await http.get(f"/v1/runs/{run_id}")).status_code == 404
+
+            metrics = (await http.get("/metrics")).text
+            assert "hypereyes_gateway_runs_lost_total 2.0" in metrics
+            # The service goes on: the next ask is answered.
+            again = await http.post("/v1/ask", json={"question": QUESTION})
+            assert again.status_code == 200 and again.json()["status"] == "completed"
+    finally:
+        server.stop()
