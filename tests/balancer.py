@@ -70,11 +70,11 @@ class Balancer:
             started.set()
             async with server:
                 await stop.wait()
-            # The connections still open end with it, before its loop closes.
-            others = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
-            for task in others:
-                task.cancel()
-            await asyncio.gather(*others, return_exceptions=True)
+            # Closed to new connections; the ones still open end with it, before its loop.
+            while others := [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]:
+                for task in others:
+                    task.cancel()
+                await asyncio.gather(*others, return_exceptions=True)
 
         thread = threading.Thread(target=loop.run_until_complete, args=(main(),), daemon=True)
         thread.start()

@@ -232,12 +232,18 @@ def _check_run(report: Report, run: StoredRun, answered: list[Answered]) -> None
     latency = report.latency_taken_over_ms if info.attempts > 1 else report.latency_clean_ms
     latency.append(result.latency_ms.total_ms)
     took = result.latency_ms
+    starts = [
+        f"+{int(event_id.partition('-')[0]) / 1000 - info.created_at:.1f}"
+        for event_id, kind in run.events
+        if kind == "run.started"
+    ]
     report.slowest.append(
         (
             took.total_ms,
             f"{name} ({info.id}): {took.total_ms / 1000:.1f} s, {info.attempts} attempts — "
             f"queued {took.queue_ms / 1000:.1f} s, policy {took.policy_ms / 1000:.1f} s, "
-            f"tools {took.tools_ms / 1000:.1f} s, the rest {took.overhead_ms / 1000:.1f} s",
+            f"tools {took.tools_ms / 1000:.1f} s, the rest {took.overhead_ms / 1000:.1f} s; "
+            f"started at {', '.join(starts)} s",
         )
     )
     turns = result.trajectory

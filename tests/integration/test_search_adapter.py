@@ -3,6 +3,7 @@
 import asyncio
 import base64
 import io
+import time
 from typing import Any
 
 import httpx
@@ -22,8 +23,10 @@ from hypereyes_search.client import (
     text,
 )
 from hypereyes_search.limiter import DEFAULT_KEY as LEASES_KEY
+from hypereyes_search.singleflight import LEASE_S
 from tests.balancer import Balancer
 from tests.conftest import AdapterFactory
+from tests.waits import eventually
 
 
 def png(color: tuple[int, int, int] = (200, 30, 30), size: tuple[int, int] = (64, 48)) -> bytes:
@@ -125,6 +128,49 @@ async def test_single_flight_collapses_100_identical_concurrent_misses_into_one_
     results = [r.results[0] for r in responses]
     assert all(r.error is None and r.items == results[0].items for r in results)
     assert sum(not r.cached for r in results) == 1  # exactly one caller made the call
+
+
+async def test_a_replica_killed_leading_an_identical_search_holds_the_others_a_lease_at_most(
+    start_adapter: AdapterFactory,
+    serpapi_env: dict[str, str],
+    fake_serpapi: str,
+    redis_sync: redis.Redis,
+) -> None:
+    """The leader's lock is a lease it renews while its call runs: alive, it outlasts its
+    lease; killed, the other replica calls upstream itself once the lease lapses, long
+    before the longest a call may take (the default wait here: 145 s)."""
+    configure_fake(fake_serpapi, latency_ms=30_000)  # the leader's call outlives it
+    (leader, leading), (_, waiting) = start_adapter(**serpapi_env), start_adapter(**serpapi_env)
+    first = SearchClient(leading)
+    call = asyncio.create_task(first.search([text("Grace Hopper")]))
+
+    def lock_ttls() -> list[int]:
+        return [int(redis_sync.pttl(k)) for k in redis_sync.scan_iter("hx:search:*:lock:*")]
+
+    await eventually(lambda: _true(bool(lock_ttls())), timeout_s=10, what="the leader's lock")
+    assert 0 < lock_ttls()[0] <= LEASE_S * 1000
+    renewed_at = time.monotonic() + LEASE_S  # it is still held a whole lease on: renewed
+    await eventually(
+        lambda: _true(time.monotonic() > renewed_at and bool(lock_ttls())),
+        timeout_s=LEASE_S + 5,
+        what="the lock held past its first lease",
+    )
+    configure_fake(fake_serpapi, latency_ms=0)
+    async with SearchClient(waiting) as second:
+        follower = asyncio.create_task(second.search([text("Grace Hopper")]))
+        await asyncio.sleep(
+            0.5
+        )  # likely waiting on the lock by now; answered in a lease either way
+        leader.kill()
+        response = await asyncio.wait_for(follower, timeout=LEASE_S + 10)
+    assert response.results[0].error is None and response.results[0].items
+    assert fake_stats(fake_serpapi)["requests"] == 2  # the dead leader's, then its own
+    call.cancel()
+    await first.aclose()
+
+
+async def _true(value: bool) -> bool:
+    return value
 
 
 async def test_record_then_replay_makes_no_upstream_call(

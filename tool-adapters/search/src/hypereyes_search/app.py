@@ -94,7 +94,7 @@ def _build(settings: SearchSettings) -> _State:
             "image": settings.SEARCH_CACHE_TTL_IMAGE_S,
         },
     )
-    flights = SingleFlight(cache, lock_ttl_s=settings.flight_lock_s)
+    flights = SingleFlight(cache, wait_s=settings.flight_wait_s)
     service = SearchService(settings, backend, cache, flights, images)
     return _State(redis, limiter, backend, images, signer, service)
 

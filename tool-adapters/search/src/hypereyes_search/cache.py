@@ -44,6 +44,10 @@ if value then return {1, value} end
 if redis.call('SET', KEYS[2], ARGV[1], 'NX', 'PX', ARGV[2]) then return {2} end
 return {0}
 """
+_RENEW_LOCK = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('PEXPIRE', KEYS[1], ARGV[2]) end
+return 0
+"""
 _STORE_AND_UNLOCK = """
 if ARGV[3] == 'keep' then
   redis.call('SET', KEYS[1], ARGV[1])
@@ -94,6 +98,7 @@ class SearchCache:
         self._unlock = redis.register_script(_UNLOCK)
         self._get_or_lock = redis.register_script(_GET_OR_LOCK)
         self._store_and_unlock = redis.register_script(_STORE_AND_UNLOCK)
+        self._renew_lock = redis.register_script(_RENEW_LOCK)
 
     def mode_for(self, control: CacheControl | None) -> CacheMode:
         """The mode a request gets: its own, unless the adapter only replays."""
@@ -143,6 +148,10 @@ class SearchCache:
 
     async def locked(self, key: str) -> bool:
         return bool(await self._redis.exists(self.lock_key(key)))
+
+    async def renew_lock(self, key: str, token: str, ttl_ms: int) -> bool:
+        """Extend our single-flight lock of `key`; False when it is no longer ours."""
+        return bool(await self._renew_lock(keys=[self.lock_key(key)], args=[token, ttl_ms]))
 
     async def unlock(self, key: str, token: str) -> None:
         await self._unlock(keys=[self.lock_key(key)], args=[token])

@@ -100,7 +100,7 @@ class SearchSettings(ServiceSettings):
         return "serpapi" if self.SERPAPI_API_KEY is not None else "local"
 
     @property
-    def flight_lock_s(self) -> float:
+    def flight_wait_s(self) -> float:
         """The longest one upstream search can take: queue wait, every attempt, every backoff."""
         if self.SEARCH_FLIGHT_LOCK_S is not None:
             return self.SEARCH_FLIGHT_LOCK_S

@@ -1,15 +1,20 @@
 """Identical concurrent misses make one upstream call, within a replica and across replicas.
 
 In a replica, callers of one key share one task. Across replicas, the first takes a
-Redis lock (`hx:search:v1:lock:…`, expiring) and calls upstream; the others poll the
-cache until the result lands there, or until the lock is gone without a result (the call
-failed, and errors aren't cached), when one of them takes the lock and tries itself.
+Redis lock (`hx:search:v1:lock:…`) and calls upstream; the others poll the cache until the
+result lands there, or until the lock is gone without a result (the call failed, and
+errors aren't cached), when one of them takes the lock and tries itself. The lock is a
+lease of `LEASE_S`, renewed while its call runs: a replica that dies mid-call holds the
+others up for a lease at most, not for the longest a call may take.
 """
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections.abc import Awaitable, Callable
+
+from redis.exceptions import RedisError
 
 from hypereyes_search.api import SearchItem
 from hypereyes_search.backends.base import BackendError
@@ -20,12 +25,15 @@ Fetch = Callable[[], Awaitable[list[SearchItem]]]
 log = logging.getLogger(__name__)
 _POLL_FIRST_S = 0.01
 _POLL_MAX_S = 0.2
+LEASE_S = 5.0
 
 
 class SingleFlight:
-    def __init__(self, cache: SearchCache, *, lock_ttl_s: float) -> None:
+    def __init__(self, cache: SearchCache, *, wait_s: float, lease_s: float = LEASE_S) -> None:
+        """`wait_s`: the longest an identical miss waits on another replica's call."""
         self._cache = cache
-        self._lock_ttl_ms = int(lock_ttl_s * 1000)
+        self._wait_s = wait_s
+        self._lease_ms = int(lease_s * 1000)
         self._flights: dict[str, asyncio.Task[tuple[list[SearchItem], bool]]] = {}
 
     async def run(
@@ -45,9 +53,9 @@ class SingleFlight:
     async def _lead(
         self, key: str, kind: Kind, fetch: Fetch, keep: bool
     ) -> tuple[list[SearchItem], bool]:
-        deadline = time.monotonic() + self._lock_ttl_ms / 1000
+        deadline = time.monotonic() + self._wait_s
         while True:
-            got = await self._cache.get_or_lock(key, self._lock_ttl_ms)
+            got = await self._cache.get_or_lock(key, self._lease_ms)
             if isinstance(got, CachedResult):  # another replica finished just before
                 return got.items, True
             if got is None:
@@ -57,7 +65,7 @@ class SingleFlight:
                 await asyncio.sleep(_POLL_FIRST_S)  # the lock went empty-handed: retry, gently
                 continue
             try:
-                items = await fetch()
+                items = await self._holding(key, got, fetch)
             except BaseException:
                 await self._unlock_quietly(key, got)
                 raise
@@ -67,6 +75,25 @@ class SingleFlight:
                 log.warning("could not cache a %s result", kind, exc_info=True)
                 await self._unlock_quietly(key, got)
             return items, False
+
+    async def _holding(self, key: str, token: str, fetch: Fetch) -> list[SearchItem]:
+        """`fetch()`, the lock renewed every third of its lease meanwhile."""
+        renewer = asyncio.create_task(self._renew(key, token))
+        try:
+            return await fetch()
+        finally:
+            renewer.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await renewer
+
+    async def _renew(self, key: str, token: str) -> None:
+        while True:
+            await asyncio.sleep(self._lease_ms / 3000)
+            try:
+                if not await self._cache.renew_lock(key, token, self._lease_ms):
+                    return  # lapsed (a stall, Redis lost it): another may lead now
+            except RedisError:  # tried again at the next third; it may lapse meanwhile
+                log.warning("could not renew a single-flight lock", exc_info=True)
 
     async def _unlock_quietly(self, key: str, token: str) -> None:
         """Best effort: a lock left behind expires by itself."""
