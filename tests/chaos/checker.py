@@ -127,8 +127,14 @@ class Report:
                 f"{self.internal_errors} / {self.no_retry_after}",
             ),
             ("upstream searches in flight, peak (cap)", f"{self.cap_peak} ({SEARCH_CAP})"),
-            ("run latency, not taken over: p50 / p99", _percentiles(self.latency_clean_ms)),
-            ("run latency, taken over: p50 / p99", _percentiles(self.latency_taken_over_ms)),
+            (
+                "submitted to finished, not taken over: p50 / p99",
+                _percentiles(self.latency_clean_ms),
+            ),
+            (
+                "submitted to finished, taken over: p50 / p99",
+                _percentiles(self.latency_taken_over_ms),
+            ),
         ]
         width = max(len(name) for name, _ in rows)
         lines = [f"| {'':<{width}} | |", f"| {'-' * width} | --- |"]
@@ -230,7 +236,8 @@ def _check_run(report: Report, run: StoredRun, answered: list[Answered]) -> None
         report.failed[_reason(result.error)] += 1
         report.problems.append(f"{name}: {info.status}: {result.error}")
     latency = report.latency_taken_over_ms if info.attempts > 1 else report.latency_clean_ms
-    latency.append(result.latency_ms.total_ms)
+    wall_s = (info.finished_at or info.created_at) - info.created_at  # by Redis's clock
+    latency.append(wall_s * 1000)
     took = result.latency_ms
     starts = [
         f"+{int(event_id.partition('-')[0]) / 1000 - info.created_at:.1f}"
@@ -239,8 +246,8 @@ def _check_run(report: Report, run: StoredRun, answered: list[Answered]) -> None
     ]
     report.slowest.append(
         (
-            took.total_ms,
-            f"{name} ({info.id}): {took.total_ms / 1000:.1f} s, {info.attempts} attempts — "
+            wall_s,
+            f"{name} ({info.id}): {wall_s:.1f} s, {info.attempts} attempts — "
             f"queued {took.queue_ms / 1000:.1f} s, policy {took.policy_ms / 1000:.1f} s, "
             f"tools {took.tools_ms / 1000:.1f} s, the rest {took.overhead_ms / 1000:.1f} s; "
             f"started at {', '.join(starts)} s",

@@ -181,6 +181,33 @@ async def test_a_failed_search_is_said_and_the_run_goes_on(
     assert result.trajectory[0].tools[0].searches[0].error is not None
 
 
+async def test_a_run_that_times_out_in_a_tool_round_keeps_the_turn_it_counted(
+    engine_for: EngineFactory, sim_app: SimFactory
+) -> None:
+    """The policy gave the turn (its tokens were spent, its round begun): the result's
+    trajectory has it, so its rounds, searches and usage are the trajectory's sums."""
+
+    async def never_answer(reader: asyncio.StreamReader, _: asyncio.StreamWriter) -> None:
+        await reader.read()  # until the client hangs up
+
+    hole = await asyncio.start_server(never_answer, "127.0.0.1", 0)
+    port = hole.sockets[0].getsockname()[1]
+    turns = [SEARCH_HUBBLE, "<reason>r</reason><answer>unknown</answer>"]
+    try:
+        engine = engine_for(await sim_app(turns), f"http://127.0.0.1:{port}")
+        result = await engine.run("Q?", [], RunOptions(timeout_s=1.0))
+    finally:
+        hole.close()
+    assert result.status == "timeout"
+    assert [t.raw for t in result.trajectory] == [SEARCH_HUBBLE]
+    assert (result.tool_rounds, result.tool_invocations) == (1, 0)
+    turn = result.trajectory[0]
+    assert (result.usage.prompt_tokens, result.usage.completion_tokens) == (
+        turn.prompt_tokens,
+        turn.completion_tokens,
+    )
+
+
 async def test_unknown_tools_and_image_ids_are_observations_not_crashes(
     engine_for: EngineFactory, sim_app: SimFactory
 ) -> None:

@@ -34,7 +34,7 @@ from hypereyes_orchestrator.events import (
     TurnStarted,
 )
 from hypereyes_orchestrator.export import export_run
-from hypereyes_orchestrator.store import events_key, run_key
+from hypereyes_orchestrator.store import RunStore, events_key, run_key
 from tests.procs import Processes, start_policy_sim, start_worker
 from tests.waits import eventually
 
@@ -584,3 +584,33 @@ async def test_admission_reads_the_live_workers_and_the_backlog_in_one_go(
         return live == 1 and backlog.waiting == backlog.running == 0 and backlog.drain_per_s > 0
 
     await eventually(drained, timeout_s=60, what="the worker to take and end both runs")
+
+
+async def test_strikes_fall_on_take_overs_and_failures_not_on_a_worker_resuming_its_own_run(
+    redis_async: Redis,
+) -> None:
+    """The store's rule, on a real Redis: another worker starting a run still owned takes it
+    over (a strike); its own owner starting it again (it left it when Redis failed under
+    it) takes nothing; a worker whose task failed hands it back with a strike, once."""
+    store = RunStore(redis_async)
+    await store.ensure_group()
+    run_id = await OrchestratorClient(redis_async).submit(QUESTION, [image()])
+    entry = (await store.deliveries("w1", 1, block_ms=100))[0].entry
+
+    async def strikes() -> int:
+        return int(await redis_async.hget(run_key(run_id), "strikes") or 0)
+
+    first = await store.start(run_id, "w1")
+    assert first is not None and not first.taken_over
+    assert await store.strikes_if_taken_over(run_id, "w1") is None
+    again = await store.start(run_id, "w1")
+    assert again is not None and not again.taken_over and await strikes() == 0
+
+    assert await store.strikes_if_taken_over(run_id, "w2") == 0
+    taken = await store.start(run_id, "w2")
+    assert taken is not None and taken.taken_over and await strikes() == 1
+
+    assert await store.release(run_id, "w2", entry, idle_ms=10_000, failed=True)
+    assert await strikes() == 2 and await owner(redis_async, run_id) is None
+    after = await store.start(run_id, "w2")  # the failure was counted once, at the release
+    assert after is not None and not after.taken_over and await strikes() == 2

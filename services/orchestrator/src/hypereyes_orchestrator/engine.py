@@ -79,6 +79,9 @@ class _Run:
         self.status: RunStatus = "budget_exhausted"
         self.answer: str | None = None
         self.error: str | None = None
+        self.unfinished: TurnRecord | None = None
+        """The policy's turn whose tool round has not ended: kept in the result of a run
+        that ends during it (a timeout, a cancel), since its tokens and round counted."""
 
     def elapsed(self) -> float:
         return self.state.elapsed_s + time.monotonic() - self.began
@@ -150,6 +153,8 @@ class Engine:
         match run.status:
             case "failed" | "timeout" as status:
                 await run.hooks.event(events.RunError(status=status, message=run.error or status))
+        if run.unfinished is not None:
+            state.trajectory.append(run.unfinished)
         return self._result(run)
 
     async def _restore(self, run: _Run, images: Sequence[bytes]) -> None:
@@ -189,6 +194,7 @@ class Engine:
         for index in range(len(state.trajectory), options.max_turns):
             await run.hooks.event(events.TurnStarted(turn=index))
             record, turn = await self._turn(run, index)
+            run.unfinished = record
             if turn.kind == "answer":
                 run.status, run.answer = "completed", turn.answer
                 _keep(run, record)
@@ -340,6 +346,7 @@ def _calls_allowed(state: RunState, index: int) -> bool:
 
 
 def _keep(run: _Run, record: TurnRecord) -> None:
+    run.unfinished = None
     run.state.trajectory.append(record)
     run.messages.extend(after_turn(record, run.parts))
 

@@ -105,8 +105,9 @@ redis.call('EXPIRE', KEYS[1], ARGV[4])
 return {1, entry}
 """
 
-# KEYS: run. ARGV: worker, ttl. A run still owned is taken over (its owner stopped renewing
-# it, or failed in its task for it): a strike, until the run next finishes a turn.
+# KEYS: run. ARGV: worker, ttl. A run still owned by another worker is taken over (its
+# owner stopped renewing it): a strike, until the run next finishes a turn. Its own owner
+# starting it again (it left it when Redis failed) takes nothing over.
 # → {'missing'} | {'done'} | {'run', attempts, now, request, state, created_ms, cancel,
 # strikes, taken over (1 | 0)}
 START = (
@@ -117,7 +118,7 @@ if not status then return {'missing'} end
 if status ~= 'queued' and status ~= 'running' then return {'done'} end
 local owner = redis.call('HGET', KEYS[1], 'owner')
 local taken = 0
-if status == 'running' and owner then
+if status == 'running' and owner and owner ~= ARGV[1] then
   redis.call('HINCRBY', KEYS[1], 'strikes', 1)
   redis.call('HSET', KEYS[1], 'taken_from', owner)
   taken = 1
@@ -176,12 +177,15 @@ return redis.call('HEXISTS', KEYS[1], 'cancel')
 
 # KEYS: run, stream. ARGV: worker, group, entry, idle ms, failed ('1' | ''). Hands a run
 # back: its entry looks abandoned at once, so the next reclaim takes it. A worker shutting
-# down gives it up (not an attempt); one whose task for it failed keeps it owned, so that
-# the next start takes it over (a strike). → 1, or 0 (not ours)
+# down gives it up (not an attempt); one whose task for it failed counts a strike against
+# it now (whoever starts it next, this worker too). → 1, or 0 (not ours)
 RELEASE = """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return 0 end
-if ARGV[5] ~= '1' then
-  redis.call('HDEL', KEYS[1], 'owner')
+redis.call('HDEL', KEYS[1], 'owner')
+if ARGV[5] == '1' then
+  redis.call('HINCRBY', KEYS[1], 'strikes', 1)
+  redis.call('HDEL', KEYS[1], 'taken_from')
+else
   redis.call('HINCRBY', KEYS[1], 'attempts', -1)
 end
 redis.call('XCLAIM', KEYS[2], ARGV[2], ARGV[1], 0, ARGV[3], 'IDLE', ARGV[4], 'JUSTID')
@@ -533,13 +537,13 @@ class RunStore:
             taken_over=bool(reply[8]),
         )
 
-    async def strikes_if_taken_over(self, run_id: str) -> int | None:
-        """The run's strikes so far if starting it now takes it over (it is still owned by
-        a worker that stopped renewing it); None if it does not."""
+    async def strikes_if_taken_over(self, run_id: str, worker: str) -> int | None:
+        """The run's strikes so far if `worker` starting it now takes it over (it is still
+        owned by another worker, which stopped renewing it); None if it does not."""
         status, owner, strikes = await self.redis.hmget(
             run_key(run_id), ["status", "owner", "strikes"]
         )
-        if status != b"running" or owner is None:
+        if status != b"running" or owner is None or owner == worker.encode():
             return None
         return int(strikes or 0)
 

@@ -196,10 +196,11 @@ class Worker:
         """Hold a run on its last strike (its entry kept, not started) until it is this
         worker's only started run and the first of those waiting: a run that takes its
         worker down then fails alone; the runs resumed with it go on."""
-        strikes = await self._store.strikes_if_taken_over(active.run_id)
+        strikes = await self._store.strikes_if_taken_over(active.run_id, self.name)
         if strikes is None or strikes + 1 != self._settings.ORCH_MAX_ATTEMPTS - 1:
             return
         metrics.RUNS_ALONE.inc()
+        log.info("run %s is on its last strike: it waits to run alone", active.run_id)
 
         def turn() -> bool:
             if self._running_alone is not None:
@@ -212,6 +213,7 @@ class Worker:
             self._changed.notify_all()
             await self._changed.wait_for(turn)
             self._running_alone = active
+        log.info("run %s runs alone", active.run_id)
 
     async def _run(self, active: _Active) -> None:
         if active.reclaimed:
