@@ -23,6 +23,7 @@ from hypereyes_search.client import (
     text,
 )
 from hypereyes_search.limiter import DEFAULT_KEY as LEASES_KEY
+from hypereyes_search.signing import ImageURLSigner
 from hypereyes_search.singleflight import LEASE_S
 from tests.balancer import Balancer
 from tests.conftest import AdapterFactory
@@ -471,16 +472,21 @@ async def test_an_unreadable_cached_value_is_a_miss_not_an_error(
     assert fake_stats(fake_serpapi)["requests"] == 2
 
 
-def test_a_lost_redis_is_a_503_for_the_batch(fake_serpapi: str) -> None:
+def test_a_lost_redis_is_a_503_for_the_batch_and_for_an_image_link(fake_serpapi: str) -> None:
     from hypereyes_cli.supervisor import redis_server
     from tests.procs import start_search_adapter
 
+    key = "a-signing-key-for-this-test"
     with redis_server() as private:
-        proc, url = start_search_adapter({"REDIS_URL": private, "REDIS_SOCKET_TIMEOUT_S": "1"})
+        env = {"REDIS_URL": private, "REDIS_SOCKET_TIMEOUT_S": "1", "SEARCH_URL_SIGNING_KEY": key}
+        proc, url = start_search_adapter(env)
     try:  # the Redis server is gone now
         response = httpx.post(f"{url}/v1/search", json={"entries": [{"text": "x"}]}, timeout=30)
-        assert response.status_code == 503
+        assert response.status_code == 503 and response.headers["retry-after"] == "1"
         assert "Redis is unavailable" in response.json()["error"]["message"]
+        token = ImageURLSigner(key.encode(), ttl_s=60).sign("0" * 64)
+        link = httpx.get(f"{url}/v1/images/{token}", timeout=30)  # SerpAPI fetching a crop
+        assert link.status_code == 503 and link.headers["retry-after"] == "1"
         assert httpx.get(f"{url}/readyz").status_code == 503
     finally:
         proc.stop()

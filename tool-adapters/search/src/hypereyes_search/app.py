@@ -148,13 +148,18 @@ def create_app(settings: SearchSettings) -> FastAPI:
                 metrics.BATCHES.labels("503").inc()
                 log.warning("batch refused: Redis unavailable (%s)", type(exc).__name__)
                 return error_response(
-                    503, f"the adapter's Redis is unavailable ({type(exc).__name__}); retry later"
+                    503,
+                    f"the adapter's Redis is unavailable ({type(exc).__name__}); retry later",
+                    headers={"Retry-After": "1"},
                 )
             metrics.BATCHES.labels("200").inc()
             # Serialized here: FastAPI would validate the model once more on the way out.
             return Response(response.model_dump_json(), media_type="application/json")
 
-    @app.get("/v1/images/{token}", responses={404: {"model": ErrorResponse}})
+    @app.get(
+        "/v1/images/{token}",
+        responses={404: {"model": ErrorResponse}, 503: {"model": ErrorResponse}},
+    )
     async def image(token: str) -> Response:
         """A stored image, for a search engine that fetches by URL; the link expires."""
         gone = "no such image: the link is invalid or has expired"
@@ -162,7 +167,14 @@ def create_app(settings: SearchSettings) -> FastAPI:
             sha = state.signer.verify(token)
         except InvalidToken:
             return error_response(404, gone)
-        data = await state.images.get(sha)
+        try:
+            data = await state.images.get(sha)
+        except RedisError as exc:  # found by the campaign: a 500 while Redis restarted
+            return error_response(
+                503,
+                f"the adapter's Redis is unavailable ({type(exc).__name__}); retry later",
+                headers={"Retry-After": "1"},
+            )
         if data is None:
             return error_response(404, gone)
         return Response(data, media_type=_media_type(data), headers={"Cache-Control": "private"})
