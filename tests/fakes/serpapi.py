@@ -243,11 +243,6 @@ def _delay_ms(engine: str) -> float:
     )
 
 
-SETTLE_HOPS = 3
-"""Turns of the event loop a new search waits before it counts: a disconnect that came in
-the same batch of I/O is then counted out before it (see `_wait_unless_gone`)."""
-
-
 class _Flight:
     """One search in flight, from its start until its answer or its caller hanging up."""
 
@@ -482,11 +477,7 @@ async def search(request: Request) -> JSONResponse:
     param = ENGINE_PARAM.get(engine)
     value = params.get(param, "") if param else ""
 
-    # A caller that timed out, hung up and tried again is one search in flight, not two:
-    # the disconnects that reached the server with this request are counted out first.
-    for _ in range(SETTLE_HOPS):
-        await asyncio.sleep(0)
-    # All accounting and decisions happen before the next await (atomic under asyncio).
+    # All accounting and decisions happen before the first await (atomic under asyncio).
     flight = _Flight()
     STATS.requests += 1
     STATS.by_engine[engine] += 1
