@@ -152,18 +152,23 @@ class Gateway:
 
     async def events(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
         await self.info(key_id, run_id)
+        async for event in self._followed(run_id, after):
+            yield event
+
+    async def finished(self, key_id: str, run_id: str) -> RunInfo:
+        """Follow a run this key just submitted to its end (the caller bounds the wait)
+        and free its slot."""
+        async for _ in self._followed(run_id):
+            pass
+        await self._limits.end_run(key_id, run_id)
+        return await self.info(key_id, run_id)
+
+    async def _followed(self, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
         try:
             async for event in self._runs.events(run_id, after):
                 yield event
         except RunNotFound:
             raise _lost(run_id) from None
-
-    async def finished(self, key_id: str, run_id: str) -> RunInfo:
-        """Follow a run to its end (the caller bounds the wait) and free its slot."""
-        async for _ in self.events(key_id, run_id):
-            pass
-        await self._limits.end_run(key_id, run_id)
-        return await self.info(key_id, run_id)
 
     async def release(self, key_id: str, run_id: str) -> None:
         await self._limits.end_run(key_id, run_id)
