@@ -19,8 +19,9 @@ import httpx
 from redis.asyncio import Redis
 
 from hypereyes_orchestrator.api import FINAL_STATUSES
+from hypereyes_orchestrator.store import RunStore
 from hypereyes_policy_sim import requestlog
-from tests.chaos.checker import Report, check, read_runs
+from tests.chaos.checker import Report, check, read_runs, run_ids
 from tests.chaos.driver import Driver, plan_asks
 from tests.chaos.faults import CI, FULL, Injector, Plan, schedule
 from tests.chaos.stack import ChaosStack, chaos_stack
@@ -90,20 +91,12 @@ async def campaign(seed: int, plan: Plan) -> Report:
 
 async def _settle(redis: Redis) -> None:
     """Wait (with a deadline) until every run in the store has ended."""
-    deadline = time.monotonic() + SETTLE_S
+    store, deadline = RunStore(redis), time.monotonic() + SETTLE_S
     while time.monotonic() < deadline:
-        open_runs = 0
-        async for key in redis.scan_iter(match="hx:run:*", count=1000):
-            if bytes(key).count(b":") == 2:
-                status = await redis.hget(key, "status")
-                open_runs += status is None or _text(status) not in FINAL_STATUSES
-        if not open_runs:
+        statuses = [await store.status(run_id) for run_id in await run_ids(redis)]
+        if all(status in FINAL_STATUSES for status in statuses):
             return
         await asyncio.sleep(0.5)
-
-
-def _text(value: bytes | str) -> str:
-    return value.decode() if isinstance(value, bytes) else value
 
 
 async def _worker_counters(stack: ChaosStack) -> dict[str, float]:

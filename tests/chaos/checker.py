@@ -32,14 +32,16 @@ class StoredRun:
         return match.group(0) if match else None
 
 
+async def run_ids(redis: Redis) -> list[str]:
+    """Every run in the store (`hx:run:{id}`; not its events' or channel's keys)."""
+    keys = [bytes(k).decode() async for k in redis.scan_iter(match="hx:run:*", count=1000)]
+    return [key.removeprefix("hx:run:") for key in keys if key.count(":") == 2]
+
+
 async def read_runs(redis: Redis) -> list[StoredRun]:
     store = RunStore(redis)
     runs = []
-    async for key in redis.scan_iter(match="hx:run:*", count=1000):
-        name = bytes(key).decode()
-        if name.count(":") != 2:  # a run's events or channel, not the run
-            continue
-        run_id = name.removeprefix("hx:run:")
+    for run_id in await run_ids(redis):
         entries: list[tuple[bytes, dict[bytes, bytes]]] = await redis.xrange(events_key(run_id))  # type: ignore[assignment]
         events = [(entry.decode(), fields.get(b"type", b"").decode()) for entry, fields in entries]
         runs.append(StoredRun(await store.info(run_id), events))

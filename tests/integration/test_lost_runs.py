@@ -12,6 +12,8 @@ import redis.asyncio as aioredis
 
 from hypereyes_cli.supervisor import RedisServer
 from hypereyes_gateway.auth import digest
+from hypereyes_orchestrator.store import RunStore
+from tests.chaos.checker import run_ids
 from tests.procs import (
     Processes,
     start_gateway,
@@ -29,9 +31,9 @@ QUESTION = "When was the Eiffel Tower built?"
 async def running(url: str, count: int) -> bool:
     client = aioredis.Redis.from_url(url)
     try:
-        keys = [k async for k in client.scan_iter("hx:run:*") if k.count(b":") == 2]
-        statuses = [await client.hget(key, "status") for key in keys]
-        return statuses.count(b"running") >= count
+        store = RunStore(client)
+        statuses = [await store.status(run_id) for run_id in await run_ids(client)]
+        return statuses.count("running") >= count
     finally:
         await client.aclose()
 

@@ -3,7 +3,6 @@ request: whoever checks a run's history (the reliability campaign) compares the 
 run kept against the turns the policy was asked for and gave."""
 
 import hashlib
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO
@@ -52,4 +51,4 @@ class RequestLog:
 
 def read(path: Path) -> list[Answered]:
     lines = path.read_text(encoding="utf-8").splitlines()
-    return [Answered.model_validate(json.loads(line)) for line in lines if line]
+    return [Answered.model_validate_json(line) for line in lines if line]
