@@ -3,7 +3,7 @@
 In-process services (ASGI apps in the test's event loop) and the engine factory are in
 `tests/integration/conftest.py`."""
 
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Generator, Iterator
 
 import httpx
 import pytest
@@ -72,12 +72,26 @@ def fake_serpapi(fake_serpapi_session: str) -> str:
 AdapterFactory = Callable[..., tuple[Process, str]]
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, pytest.TestReport, pytest.TestReport]:
+    """Keep each phase's report on its test, so that fixtures can tell a failed test."""
+    report = yield
+    setattr(item, f"report_{report.when}", report)
+    return report
+
+
 @pytest.fixture
-def processes() -> Iterator[Processes]:
-    """Processes this test starts (`processes.keep(start_…(env))`), stopped after it."""
+def processes(request: pytest.FixtureRequest) -> Iterator[Processes]:
+    """Processes this test starts (`processes.keep(start_…(env))`), stopped after it; a
+    failed test prints the end of each one's log (what CI shows of a rare failure)."""
     procs = Processes()
     yield procs
     procs.stop_all()
+    report = getattr(request.node, "report_call", None)
+    if report is not None and report.failed:
+        procs.print_logs()
 
 
 @pytest.fixture

@@ -79,3 +79,8 @@ class Processes:
     def stop_all(self) -> None:
         for proc in reversed(self._procs):
             proc.stop()
+
+    def print_logs(self, tail_chars: int = 4000) -> None:
+        for proc in self._procs:
+            print(f"----- {proc.name} (pid {proc.popen.pid}): the end of its log -----")
+            print(proc.log()[-tail_chars:])

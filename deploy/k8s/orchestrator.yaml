@@ -1,4 +1,4 @@
-# Orchestrator workers (README, "Orchestrator"): they run from the Redis stream hx:runs
+# Orchestrator workers (README, "Orchestrator"): they run from the Redis stream hx:{runs}
 # (consumer group `workers`); /healthz, /readyz and /metrics on 8091. Scaled by KEDA on
 # the stream: the ScaledObject below makes and owns their HorizontalPodAutoscaler.
 apiVersion: apps/v1
@@ -154,13 +154,13 @@ spec:
       name: runs-in-progress
       metadata:
         address: redis.hypereyes.svc.cluster.local:6379
-        stream: hx:runs
+        stream: "hx:{runs}"
         consumerGroup: workers
         pendingEntriesCount: "24"
     - type: redis-streams
       name: runs-waiting
       metadata:
         address: redis.hypereyes.svc.cluster.local:6379
-        stream: hx:runs
+        stream: "hx:{runs}"
         consumerGroup: workers
         lagCount: "8"

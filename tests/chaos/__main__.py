@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 import httpx
-from redis.asyncio import Redis
 
+from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import FINAL_STATUSES
 from hypereyes_orchestrator.store import RunStore
 from hypereyes_policy_sim import requestlog
@@ -41,20 +41,26 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seeds", default="1,2,3", help="comma-separated (default 1,2,3)")
     parser.add_argument("--ci", action="store_true", help="the short version: 36 runs, 7 faults")
     parser.add_argument("--runs", type=int, help="asks per seed (default: 120; --ci: 36)")
+    parser.add_argument(
+        "--cluster",
+        action="store_true",
+        help="on a 3-primary Redis Cluster (redis.kill then kills the queue's node)",
+    )
     return parser.parse_args(argv)
 
 
-async def campaign(seed: int, plan: Plan) -> Report:
+async def campaign(seed: int, plan: Plan, *, cluster: bool) -> Report:
     rng = random.Random(seed)
     faults = schedule(plan, rng)
     folder = Path(tempfile.mkdtemp(prefix=f"hx-chaos-{seed}-"))
     asks = plan_asks(rng, plan.runs, plan.window_s, folder / "images")
     kinds = {k: sum(a.kind == k for a in asks) for k in ("sync", "sse", "chat")}
-    print(f"\n## seed {seed}: {len(asks)} asks over {plan.window_s:g} s ({kinds})")
+    on = "a 3-primary Redis Cluster" if cluster else "one Redis"
+    print(f"\n## seed {seed}: {len(asks)} asks over {plan.window_s:g} s ({kinds}), on {on}")
     print(f"{len(faults)} faults, by the schedule:")
     for fault in faults:
         print(f"  {fault}")
-    async with chaos_stack(folder, seed) as stack:
+    async with chaos_stack(folder, seed, cluster=cluster) as stack:
         print("stack up; asking", flush=True)
         started = time.monotonic()
         driver = Driver(stack.gateway_urls, started)
@@ -64,7 +70,7 @@ async def campaign(seed: int, plan: Plan) -> Report:
                 driver.run(asks, deadline_s=plan.window_s + 240), injector.play(faults)
             )
             print(f"clients done after {time.monotonic() - started:.0f} s", flush=True)
-            redis = Redis.from_url(stack.redis.url)
+            redis = stack.redis_client()
             try:
                 await _settle(redis)
                 runs = await read_runs(redis)
@@ -89,7 +95,7 @@ async def campaign(seed: int, plan: Plan) -> Report:
     return report
 
 
-async def _settle(redis: Redis) -> None:
+async def _settle(redis: RedisClient) -> None:
     """Wait (with a deadline) until every run in the store has ended."""
     store, deadline = RunStore(redis), time.monotonic() + SETTLE_S
     while time.monotonic() < deadline:
@@ -118,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs:
         plan = Plan(args.runs, plan.window_s, plan.faults)
     seeds = [int(s) for s in args.seeds.split(",") if s]
-    results = {seed: asyncio.run(campaign(seed, plan)) for seed in seeds}
+    results = {seed: asyncio.run(campaign(seed, plan, cluster=args.cluster)) for seed in seeds}
     print("\n## summary")
     for seed, report in results.items():
         verdict = "all goals met" if report.goals_met else "GOALS MISSED"

@@ -11,13 +11,15 @@ import statistics
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
-from redis.asyncio import Redis
-
+from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.store import RunStore, events_key
 from hypereyes_policy_sim.requestlog import Answered, digest
 from tests.chaos.driver import TAG, Attempt, Client
 from tests.chaos.stack import SEARCH_CAP
+
+_RUN_KEY = re.compile(r"hx:run:\{(.+)\}")
+"""A run's record (`run_key`), not its events' or channel's keys."""
 
 
 @dataclass(frozen=True)
@@ -32,13 +34,13 @@ class StoredRun:
         return match.group(0) if match else None
 
 
-async def run_ids(redis: Redis) -> list[str]:
+async def run_ids(redis: RedisClient) -> list[str]:
     """Every run in the store (`hx:run:{id}`; not its events' or channel's keys)."""
     keys = [bytes(k).decode() async for k in redis.scan_iter(match="hx:run:*", count=1000)]
-    return [key.removeprefix("hx:run:") for key in keys if key.count(":") == 2]
+    return [m[1] for key in keys if (m := _RUN_KEY.fullmatch(key))]
 
 
-async def read_runs(redis: Redis) -> list[StoredRun]:
+async def read_runs(redis: RedisClient) -> list[StoredRun]:
     store = RunStore(redis)
     runs = []
     for run_id in await run_ids(redis):

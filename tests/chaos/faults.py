@@ -179,7 +179,7 @@ class Injector:
                 await asyncio.sleep(fault.hold_s)
                 await stack.set_policy_faults()
             case "redis.kill":
-                await asyncio.to_thread(stack.redis.kill)
+                await stack.kill_redis()
                 await asyncio.sleep(fault.hold_s)
                 await stack.start_redis()
 

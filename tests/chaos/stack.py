@@ -12,9 +12,13 @@ from pathlib import Path
 
 import httpx
 
+from hypereyes.redis_client import RedisClient, create_redis
+from hypereyes.settings import ServiceSettings
 from hypereyes_cli.supervisor import Process, RedisServer, free_port
 from hypereyes_gateway.auth import digest
+from hypereyes_orchestrator.store import STREAM
 from tests.balancer import Balancer
+from tests.cluster import ClusterServers
 from tests.procs import (
     start_fake_serpapi,
     start_gateway,
@@ -59,7 +63,7 @@ class Slot:
 @dataclass
 class ChaosStack:
     folder: Path
-    redis: RedisServer
+    redis: RedisServer | ClusterServers
     fake_serpapi: str = ""
     policy: str = ""
     balancer: Balancer | None = None
@@ -76,8 +80,15 @@ class ChaosStack:
     def gateway_urls(self) -> list[str]:
         return [f"http://127.0.0.1:{slot.port}" for slot in self.gateways]
 
+    @property
+    def cluster(self) -> bool:
+        return isinstance(self.redis, ClusterServers)
+
     def _common(self) -> dict[str, str]:
-        return {"REDIS_URL": self.redis.url}
+        return {"REDIS_URL": self.redis.url, "REDIS_CLUSTER": str(self.cluster).lower()}
+
+    def redis_client(self) -> RedisClient:
+        return create_redis(ServiceSettings(REDIS_URL=self.redis.url, REDIS_CLUSTER=self.cluster))
 
     async def start_worker(self, slot: Slot) -> None:
         assert self.balancer is not None
@@ -128,6 +139,13 @@ class ChaosStack:
     async def start_redis(self) -> None:
         await asyncio.to_thread(self.redis.start)
 
+    async def kill_redis(self) -> None:
+        """Redis crashes: on a cluster, the node the queue is on."""
+        if isinstance(self.redis, ClusterServers):
+            await asyncio.to_thread(self.redis.kill, self.redis.node_of(STREAM))
+        else:
+            await asyncio.to_thread(self.redis.kill)
+
     def stop(self) -> None:
         for slot in [*self.gateways, *self.workers, *self.adapters]:
             if slot.process is not None:
@@ -150,8 +168,10 @@ class ChaosStack:
 
 
 @contextlib.asynccontextmanager
-async def chaos_stack(folder: Path, seed: int) -> AsyncIterator[ChaosStack]:
-    stack = ChaosStack(folder, RedisServer(folder / "redis"))
+async def chaos_stack(folder: Path, seed: int, *, cluster: bool) -> AsyncIterator[ChaosStack]:
+    """The stack on one Redis, or on a 3-primary Redis Cluster."""
+    redis = ClusterServers(folder / "redis") if cluster else RedisServer(folder / "redis")
+    stack = ChaosStack(folder, redis)
     try:
         await stack.start_redis()
         fake, stack.fake_serpapi = await asyncio.to_thread(start_fake_serpapi)

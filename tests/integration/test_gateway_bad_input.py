@@ -21,6 +21,7 @@ from PIL import Image
 from redis.asyncio import Redis
 
 from hypereyes_orchestrator.client import OrchestratorClient
+from hypereyes_orchestrator.store import STREAM, run_key
 from tests.stack import Stack, stack
 
 QUESTION = "Who is in the picture?"
@@ -801,7 +802,7 @@ async def test_a_bad_request_is_refused_and_leaves_nothing_behind(
     if status == 401:
         assert response.headers["www-authenticate"] == "Bearer"
 
-    assert await aredis.xlen("hx:runs") == 0, "queued despite the refusal"
+    assert await aredis.xlen(STREAM) == 0, "queued despite the refusal"
     backlog = await OrchestratorClient(aredis).backlog()
     assert (backlog.waiting, backlog.running) == (0, 0)
     assert await stored(aredis) - before == set(), "stored despite the refusal"
@@ -818,6 +819,6 @@ async def test_the_checks_see_what_a_good_request_leaves(
     assert response.status_code == 200, response.text
     answer = response.json()
     left = await stored(aredis) - before
-    assert f"hx:run:{answer['id']}" in left
+    assert run_key(answer["id"]) in left
     assert f"hx:session:{answer['session_id']}" in left
     assert f"hx:img:{hashlib.sha256(photo).hexdigest()}" in left

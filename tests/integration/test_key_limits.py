@@ -44,7 +44,7 @@ async def test_run_slots_free_up_when_runs_end_and_only_then(connection: Redis) 
     # queue, whatever its own timeout), not on a timer from admission.
     now_s = int((await connection.time())[0])
     held: list[tuple[bytes, float]] = await connection.zrange(  # type: ignore[assignment]
-        "hx:limit:runs:key", 0, -1, withscores=True
+        "hx:limit:runs:{key}", 0, -1, withscores=True
     )
     assert sorted(m for m, _ in held) == [b"c", b"d"]
     assert all(abs(score / 1000 - (now_s + 3600)) < 5 for _, score in held)
@@ -66,5 +66,5 @@ async def test_a_keys_runs_in_flight_are_bounded_in_pixels_together(connection: 
     assert (await limits.start_run("key", "d", 60, finished)).allowed
     await limits.end_run("key", "b")
     assert (await limits.start_run("key", "e", 40, finished)).allowed
-    held = await connection.hgetall("hx:limit:pixels:key")
+    held = await connection.hgetall("hx:limit:pixels:{key}")
     assert held == {b"d": b"60", b"e": b"40"}

@@ -4,25 +4,24 @@ import asyncio
 from collections.abc import AsyncIterator
 
 import pytest
-from redis.asyncio import Redis
 
-from hypereyes.redis_client import create_redis
+from hypereyes.redis_client import RedisClient, create_redis
 from hypereyes.settings import ServiceSettings
 from hypereyes_search.limiter import MAX_HANDOFFS, InflightLimiter, Overloaded
 
 
 @pytest.fixture
-async def redis(redis_url: str, redis_sync: object) -> AsyncIterator[Redis]:
+async def redis(redis_url: str, redis_sync: object) -> AsyncIterator[RedisClient]:
     client = create_redis(ServiceSettings(REDIS_URL=redis_url))
     yield client
     await client.aclose()
 
 
-def limiter(redis: Redis, limit: int, **kw: float) -> InflightLimiter:
+def limiter(redis: RedisClient, limit: int, **kw: float) -> InflightLimiter:
     return InflightLimiter(redis, limit=limit, lease_ttl_s=kw.get("ttl", 5), max_waiters=10_000)
 
 
-async def test_the_cap_holds_across_replicas_and_neither_starves(redis: Redis) -> None:
+async def test_the_cap_holds_across_replicas_and_neither_starves(redis: RedisClient) -> None:
     replicas = [limiter(redis, 4), limiter(redis, 4)]
     in_flight, peak, done = 0, 0, [0, 0]
 
@@ -41,7 +40,9 @@ async def test_the_cap_holds_across_replicas_and_neither_starves(redis: Redis) -
     assert await redis.zcard(replicas[0].key) == 0
 
 
-async def test_a_released_lease_is_handed_over_a_bounded_number_of_times(redis: Redis) -> None:
+async def test_a_released_lease_is_handed_over_a_bounded_number_of_times(
+    redis: RedisClient,
+) -> None:
     one = limiter(redis, 1)
     leases: list[str] = []
 
@@ -56,7 +57,9 @@ async def test_a_released_lease_is_handed_over_a_bounded_number_of_times(redis: 
     assert 2 <= len(set(leases)) <= 4
 
 
-async def test_waiting_past_the_deadline_is_overloaded_and_leaks_nothing(redis: Redis) -> None:
+async def test_waiting_past_the_deadline_is_overloaded_and_leaks_nothing(
+    redis: RedisClient,
+) -> None:
     one = limiter(redis, 1)
     held = await one.acquire(timeout_s=1)
     with pytest.raises(Overloaded, match=r"no upstream slot freed within 0\.1 s"):
@@ -65,7 +68,7 @@ async def test_waiting_past_the_deadline_is_overloaded_and_leaks_nothing(redis: 
     assert await redis.zcard(one.key) == 0
 
 
-async def test_a_cancelled_waiter_passes_on_a_lease_it_was_handed(redis: Redis) -> None:
+async def test_a_cancelled_waiter_passes_on_a_lease_it_was_handed(redis: RedisClient) -> None:
     one = limiter(redis, 1)
     held = await one.acquire(timeout_s=1)
     doomed = asyncio.create_task(one.acquire(timeout_s=30))
@@ -79,7 +82,7 @@ async def test_a_cancelled_waiter_passes_on_a_lease_it_was_handed(redis: Redis) 
     assert one.held == 0
 
 
-async def test_unrenewed_leases_expire(redis: Redis) -> None:
+async def test_unrenewed_leases_expire(redis: RedisClient) -> None:
     dead = limiter(redis, 2, ttl=0.3)
     await dead.acquire(timeout_s=1)
     await dead.acquire(timeout_s=1)
@@ -90,7 +93,7 @@ async def test_unrenewed_leases_expire(redis: Redis) -> None:
     await alive.release(lease)
 
 
-async def test_a_lease_reaped_after_a_stall_is_never_handed_over(redis: Redis) -> None:
+async def test_a_lease_reaped_after_a_stall_is_never_handed_over(redis: RedisClient) -> None:
     stalled = limiter(redis, 1, ttl=0.4)
     lease = await stalled.acquire(timeout_s=1)
     assert stalled._renewer is not None

@@ -5,6 +5,7 @@ from typing import Any
 import pytest
 from pydantic import SecretStr
 from redis.asyncio import Redis
+from redis.crc import key_slot
 
 from hypereyes_search.backends.serpapi import SerpApiBackend
 from hypereyes_search.cache import SearchCache, normalize_query
@@ -24,7 +25,14 @@ def cache(options: dict[str, Any] | None = None, backend: str = "serpapi") -> Se
 def test_keys_are_versioned_and_name_backend_and_kind() -> None:
     key = cache().key("text", "q", 3)
     assert key.startswith("hx:search:v1:serpapi:text:")
-    assert cache().lock_key(key).startswith("hx:search:v1:lock:serpapi:text:")
+    assert cache().lock_key(key) == f"hx:search:v1:lock:{{{key}}}"
+
+
+def test_a_key_and_its_lock_share_a_cluster_slot() -> None:
+    """One script reads a result and takes its lock: on a cluster, one shard holds both."""
+    for kind, namespace in (("text", None), ("image", "eval-1")):
+        key = cache().key(kind, "q", 3, namespace)  # type: ignore[arg-type]
+        assert key_slot(key.encode()) == key_slot(cache().lock_key(key).encode())
 
 
 FULL_WIDTH_EIFFEL = "\uff45\uff49\uff46\uff46\uff45\uff4c"

@@ -7,9 +7,9 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from redis.asyncio import Redis
 from starlette.applications import Starlette
 
+from hypereyes.redis_client import RedisClient
 from hypereyes_gateway.auth import KeyRing
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.fetch import ImageFetcher
@@ -21,7 +21,7 @@ from hypereyes_orchestrator.client import OrchestratorClient
 @dataclass(frozen=True)
 class Parts:
     settings: GatewaySettings
-    redis: Redis
+    redis: RedisClient
     keys: KeyRing
     fetcher: ImageFetcher
     gateway: Gateway

@@ -14,11 +14,10 @@ import uuid
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 
-from redis.asyncio import Redis
-
 from hypereyes.images import content_hash, pixels
 from hypereyes.imagestore import ImageStore
 from hypereyes.protocol.prompts import follow_up, with_images
+from hypereyes.redis_client import RedisClient
 from hypereyes_gateway import metrics
 from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
@@ -65,7 +64,7 @@ class Gateway:
     def __init__(
         self,
         settings: GatewaySettings,
-        redis: "Redis",
+        redis: RedisClient,
         runs: OrchestratorClient,
         inputs: Inputs,
     ) -> None:

@@ -9,6 +9,9 @@
   scores are when a run's record expires (the run store's TTL), so an entry is dropped
   with the run it names, never before. `hx:limit:pixels:{key}` holds each of those runs'
   decoded pixels: a key's runs in flight hold at most `max_pixels` together.
+
+The braces of the last two are literal, a hash tag: one script updates both, so on a
+Redis Cluster they share a shard.
 """
 
 import math
@@ -16,13 +19,11 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
-from redis.asyncio import Redis
-
-from hypereyes.redis_client import LUA_NOW_MS
+from hypereyes.redis_client import LUA_NOW_MS, RedisClient
 
 RPM_KEY = "hx:limit:rpm:"
-RUNS_KEY = "hx:limit:runs:"
-PIXELS_KEY = "hx:limit:pixels:"
+RUNS_KEY = "hx:limit:runs:{{{}}}"
+PIXELS_KEY = "hx:limit:pixels:{{{}}}"
 
 # KEYS: rpm key. ARGV: interval ms, burst. → {1, 0} allowed | {0, retry-after ms}
 _RATE = (
@@ -83,7 +84,7 @@ def _decision(reply: list[Any]) -> Decision:
 
 class Limits:
     def __init__(
-        self, redis: "Redis", *, rpm: int, max_runs: int, max_pixels: int, run_ttl_s: int
+        self, redis: RedisClient, *, rpm: int, max_runs: int, max_pixels: int, run_ttl_s: int
     ) -> None:
         """`max_pixels`: what a key's runs in flight may decode together; `run_ttl_s`: how
         long the run store keeps a run (`ORCH_RUN_TTL_S`)."""
@@ -111,7 +112,7 @@ class Limits:
         until it ends; `finished` says which of the key's runs have ended (or no longer
         exist), to free their slots first. A key's first run is never refused its pixels:
         the gateway bounds one run's already."""
-        key = RUNS_KEY + key_id
+        key = RUNS_KEY.format(key_id)
         stored: list[Any] = await self._redis.zrange(key, 0, -1)
         members = [m.decode() for m in stored]
         done = await finished(members) if members else set()
@@ -125,7 +126,7 @@ class Limits:
             pixels,
             self._max_pixels,
         ]
-        return _decision(await self._runs(keys=[key, PIXELS_KEY + key_id], args=args))
+        return _decision(await self._runs(keys=[key, PIXELS_KEY.format(key_id)], args=args))
 
     async def end_run(self, key_id: str, run_id: str) -> None:
         await self._forget(key_id, run_id)
@@ -133,6 +134,6 @@ class Limits:
     async def _forget(self, key_id: str, *run_ids: str) -> None:
         """Free the slots (and the pixels) of these runs of the key, in one round trip."""
         async with self._redis.pipeline(transaction=True) as pipe:
-            pipe.zrem(RUNS_KEY + key_id, *run_ids)
-            pipe.hdel(PIXELS_KEY + key_id, *run_ids)
+            pipe.zrem(RUNS_KEY.format(key_id), *run_ids)
+            pipe.hdel(PIXELS_KEY.format(key_id), *run_ids)
             await pipe.execute()

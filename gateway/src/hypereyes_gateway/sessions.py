@@ -16,7 +16,8 @@ import re
 import secrets
 
 from pydantic import BaseModel, Field, ValidationError
-from redis.asyncio import Redis
+
+from hypereyes.redis_client import RedisClient
 
 KEY = "hx:session:"
 SESSION_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -45,7 +46,7 @@ class Session(BaseModel):
 
 
 class Sessions:
-    def __init__(self, redis: "Redis", *, ttl_s: int) -> None:
+    def __init__(self, redis: RedisClient, *, ttl_s: int) -> None:
         self._redis = redis
         self._ttl_s = ttl_s
         self._save = redis.register_script(_SAVE)

@@ -1,14 +1,13 @@
 """Image bytes shared between services in Redis, addressed by content (`hx:img:{sha256}`)."""
 
-from redis.asyncio import Redis
-
 from hypereyes.images import content_hash
+from hypereyes.redis_client import RedisClient
 
 KEY_PREFIX = "hx:img:"
 
 
 class ImageStore:
-    def __init__(self, redis: "Redis", *, ttl_s: int) -> None:
+    def __init__(self, redis: RedisClient, *, ttl_s: int) -> None:
         self._redis = redis
         self._ttl_s = ttl_s
 

@@ -18,8 +18,11 @@ class ServiceSettings(BaseSettings):
     PORT: Annotated[int, Field(ge=1, le=65535)] = 8000
     LOG_LEVEL: str = Field("info", description="Log level: debug, info, warning, error.")
     REDIS_URL: str = Field("redis://127.0.0.1:6379/0", description="Redis connection URL.")
+    REDIS_CLUSTER: bool = Field(
+        False, description="REDIS_URL names a node of a Redis Cluster: use the cluster client."
+    )
     REDIS_MAX_CONNECTIONS: Annotated[int, Field(ge=1)] = Field(
-        64, description="Connections in this process's Redis pool."
+        64, description="Connections in this process's Redis pool (per node, on a cluster)."
     )
     REDIS_POOL_TIMEOUT_S: Annotated[float, Field(gt=0)] = Field(
         5.0, description="How long a caller waits for a free pooled connection."

@@ -52,7 +52,7 @@ def create_app(settings: OrchestratorSettings) -> FastAPI:
     app = FastAPI(
         title="HyperEyes orchestrator worker",
         version=__version__,
-        summary="Runs HyperEyes runs from the hx:runs stream; submit them with "
+        summary="Runs HyperEyes runs from the hx:{runs} stream; submit them with "
         "hypereyes_orchestrator.client.",
         lifespan=lifespan,
     )

@@ -15,9 +15,9 @@ import uuid
 from collections.abc import AsyncIterator, Sequence
 
 from opentelemetry import propagate
-from redis.asyncio import Redis
 
 from hypereyes.imagestore import ImageStore
+from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import RunInfo, RunOptions, RunRequest, RunResult
 from hypereyes_orchestrator.events import RunEvent, is_event_id
 from hypereyes_orchestrator.follow import EventHub, TooSlow
@@ -34,7 +34,7 @@ __all__ = ["Backlog", "Cancelled", "OrchestratorClient", "RunNotFound", "TooSlow
 
 
 class OrchestratorClient:
-    def __init__(self, redis: "Redis", *, ttl_s: int = RUN_TTL_S) -> None:
+    def __init__(self, redis: RedisClient, *, ttl_s: int = RUN_TTL_S) -> None:
         """`ttl_s`: how long a run, its events and its images are kept (`ORCH_RUN_TTL_S`)."""
         self._store = RunStore(redis, ttl_s=ttl_s)
         self._images = ImageStore(redis, ttl_s=ttl_s)

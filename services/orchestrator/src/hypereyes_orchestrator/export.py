@@ -10,9 +10,8 @@ SFT tools that read OpenAI-style messages (TRL, LLaMA-Factory, ms-swift) take it
 import asyncio
 from typing import Any
 
-from redis.asyncio import Redis
-
 from hypereyes.imagestore import ImageStore
+from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.conversation import conversation, restore
 from hypereyes_orchestrator.store import RunStore
@@ -32,7 +31,7 @@ def sft_record(run_id: str, messages: list[dict[str, Any]], result: RunResult) -
     }
 
 
-async def export_run(redis: "Redis", run_id: str) -> dict[str, Any]:
+async def export_run(redis: RedisClient, run_id: str) -> dict[str, Any]:
     """The SFT record of a finished run, rebuilt from its final state and stored images."""
     state, result = await RunStore(redis).final(run_id)
     if result is None:

@@ -27,9 +27,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from prometheus_client import Counter, Gauge
+from redis.asyncio import Redis
 from redis.asyncio.client import PubSub
 from redis.exceptions import RedisError
 
+from hypereyes.redis_client import pubsub_node
 from hypereyes_orchestrator.api import FINAL_STATUSES
 from hypereyes_orchestrator.events import RunEvent
 from hypereyes_orchestrator.store import RunNotFound, RunStore, decode_live, live_channel
@@ -89,6 +91,9 @@ class EventHub:
         self._idle: set[bytes] = set()
         """Channels whose last follower left: the reader unsubscribes them."""
         self._pubsub: PubSub | None = None
+        self._node: Redis | None = None
+        """Whom the pub/sub connection is to: the store's Redis, or one of its cluster's
+        nodes (`pubsub_node`)."""
         self._reader: asyncio.Task[None] | None = None
         self._lock = asyncio.Lock()
         """Held while (un)subscribing: what goes on the wire is in the order of the dict."""
@@ -217,7 +222,8 @@ class EventHub:
 
     async def _connect(self) -> PubSub:
         if self._pubsub is None:
-            pubsub = self._store.redis.pubsub(
+            self._node = await pubsub_node(self._store.redis)
+            pubsub = self._node.pubsub(
                 ignore_subscribe_messages=True, push_handler_func=_as_message
             )
             await pubsub.connect()  # type: ignore[no-untyped-call]
@@ -275,6 +281,9 @@ class EventHub:
             if pubsub.connection is not None:
                 pubsub.connection.deregister_connect_callback(self._on_connect)
             await pubsub.aclose()
+        node, self._node = self._node, None
+        if node is not None and node is not self._store.redis:
+            await node.aclose()
 
     def _on_connect(self, connection: Any) -> None:
         # redis-py has subscribed the channels again; what was published meanwhile is lost

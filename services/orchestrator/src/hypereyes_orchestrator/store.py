@@ -1,19 +1,28 @@
-"""Runs in Redis: the layout, and every change of a run's state as one atomic script.
+"""Runs in Redis: the layout, and every change of a run's state as atomic scripts.
 
-- `hx:runs`: the stream of run requests (`run`, `trace`), read by the consumer group
+- `hx:{runs}`: the stream of run requests (`run`, `trace`), read by the consumer group
   `workers`. An entry stays pending while a worker runs it, is acked and deleted at the
   end, and is reclaimed by another worker when its owner stops renewing it.
 - `hx:run:{id}`: a hash: `request`, `status` (`queued`, `running`, then the final one),
-  `owner` (the worker running it), `attempts` (deliveries), `state` (the checkpoint; at the
-  end, the final state, which the SFT export rebuilds the conversation from), `turns`,
-  `result`, `cancel`, Redis-clock times `created_ms`, `started_ms`, `finished_ms`; and
-  `strikes` (take-overs since the run last finished a turn) with `taken_from` (the worker
-  of the last one, which may refund it).
+  `entry` (its stream entry), `owner` (the worker running it), `attempts` (deliveries),
+  `state` (the checkpoint; at the end, the final state, which the SFT export rebuilds the
+  conversation from), `turns`, `result`, `cancel`, Redis-clock times `created_ms`,
+  `started_ms`, `finished_ms`; and `strikes` (take-overs since the run last finished a
+  turn) with `taken_from` (the worker of the last one, which may refund it).
 - `hx:run:{id}:events`: the run's events (`type`, `data`), capped, expiring with the run.
   The script that appends one also publishes it on the channel `hx:run:{id}:live`
   (`{entry id} {data}`), so that followers get it at once (`follow`); the stream is the
   record, the channel only the fast path.
-- `hx:workers`: a sorted set of live workers, scored by when their heartbeat expires.
+- `hx:{runs}:workers`: a sorted set of live workers, scored by when their heartbeat
+  expires; `hx:{runs}:finished:{bucket}`, runs ended per 10 s (the drain rate).
+
+The braces are literal: hash tags. A run's keys share its id's, so each run lives whole
+on one shard of a Redis Cluster, and runs spread over all of them; the queue's keys share
+`{runs}`, one shard's. So every script touches one shard: a change of a run's state is
+one script on the run's keys, and where the queue must follow (an entry acked, handed
+back), a second step on the queue's keys, ordered so that an interruption between the two
+leaves what the worker already handles: a finished run whose entry is still pending is
+dropped by the next worker to read it; an entry with no run record is dropped.
 
 Every write that depends on who owns a run checks `owner` inside the script, so a worker
 that lost a run (it stalled and was reclaimed) can't overwrite the new owner's work.
@@ -23,6 +32,7 @@ arguments and decodes their replies into types. The client (submitters) and the 
 speak to it.
 """
 
+import contextlib
 import json
 import re
 from collections.abc import Awaitable, Callable, Sequence
@@ -30,17 +40,16 @@ from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
-from redis.asyncio import Redis
-from redis.exceptions import ConnectionError, ResponseError
+from redis.exceptions import ConnectionError, RedisError, ResponseError
 
-from hypereyes.redis_client import LUA_NOW_MS
+from hypereyes.redis_client import LUA_NOW_MS, RedisClient
 from hypereyes_orchestrator.api import FINAL_STATUSES, RunInfo, RunRequest, RunResult
 from hypereyes_orchestrator.events import EVENT, Event, RunEvent, RunFinished
 from hypereyes_orchestrator.state import RunState
 
-STREAM = "hx:runs"
+STREAM = "hx:{runs}"
 GROUP = "workers"
-WORKERS = "hx:workers"
+WORKERS = "hx:{runs}:workers"
 EVENTS_MAXLEN = 10_000
 EVENTS_PER_READ = 100
 RUN_TTL_S = 86_400
@@ -50,11 +59,11 @@ _FIELDS = ("request", "status", "attempts", "turns", "created_ms", "started_ms",
 
 
 def run_key(run_id: str) -> str:
-    return f"hx:run:{run_id}"
+    return f"hx:run:{{{run_id}}}"
 
 
 def events_key(run_id: str) -> str:
-    return f"hx:run:{run_id}:events"
+    return f"hx:run:{{{run_id}}}:events"
 
 
 LIVE = ":live"
@@ -65,45 +74,42 @@ def live_channel(run_id: str) -> str:
     return f"{run_key(run_id)}{LIVE}"
 
 
-FINISHED = "hx:runs:finished:"
+FINISHED = "hx:{runs}:finished:"
 """Runs ended, counted per 10-second bucket (`{FINISHED}{ms // BUCKET_MS}`): the queue's
 drain rate, for admission."""
 BUCKET_MS = 10_000
 DRAIN_WINDOW_MS = 60_000
 
-# KEYS: run, stream, events. ARGV[a…]: group, status, result, event data, ttl, events cap
+# KEYS: run, events. ARGV[a…]: status, result, event data, ttl, events cap. Ends the run;
+# its stream entry is acked after, on the queue's shard (`RunStore._ended`).
 _FINISH = (
     LUA_NOW_MS
-    + f"local FINISHED, BUCKET_MS, DRAIN_WINDOW_MS = '{FINISHED}', {BUCKET_MS}, {DRAIN_WINDOW_MS}\n"
     + f"local LIVE = '{LIVE}'\n"
     + """
 local function finish(a)
-  local entry = redis.call('HGET', KEYS[1], 'entry')
-  redis.call('HSET', KEYS[1], 'status', ARGV[a + 1], 'result', ARGV[a + 2], 'finished_ms', now)
+  redis.call('HSET', KEYS[1], 'status', ARGV[a], 'result', ARGV[a + 1], 'finished_ms', now)
   redis.call('HDEL', KEYS[1], 'owner')
-  redis.call('XACK', KEYS[2], ARGV[a], entry)
-  redis.call('XDEL', KEYS[2], entry)
-  local event = redis.call('XADD', KEYS[3], 'MAXLEN', '~', ARGV[a + 5], '*',
-                          'type', 'run.finished', 'data', ARGV[a + 3])
-  redis.call('PUBLISH', KEYS[1] .. LIVE, event .. ' ' .. ARGV[a + 3])
-  redis.call('EXPIRE', KEYS[1], ARGV[a + 4])
-  redis.call('EXPIRE', KEYS[3], ARGV[a + 4])
-  local done = FINISHED .. math.floor(now / BUCKET_MS)
-  redis.call('INCR', done)
-  redis.call('PEXPIRE', done, DRAIN_WINDOW_MS + 2 * BUCKET_MS)
+  local event = redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[a + 4], '*',
+                          'type', 'run.finished', 'data', ARGV[a + 2])
+  redis.call('PUBLISH', KEYS[1] .. LIVE, event .. ' ' .. ARGV[a + 2])
+  redis.call('EXPIRE', KEYS[1], ARGV[a + 3])
+  redis.call('EXPIRE', KEYS[2], ARGV[a + 3])
 end
 """
 )
 
-# KEYS: run, stream. ARGV: run id, request, trace, ttl. → {1 | 0 (it exists), entry}
-SUBMIT = """
-if redis.call('EXISTS', KEYS[1]) == 1 then return {0, redis.call('HGET', KEYS[1], 'entry')} end
-local entry = redis.call('XADD', KEYS[2], '*', 'run', ARGV[1], 'trace', ARGV[3])
-redis.call('HSET', KEYS[1], 'request', ARGV[2], 'status', 'queued', 'entry', entry,
-           'created_ms', string.match(entry, '^(%d+)'), 'attempts', 0, 'turns', 0)
-redis.call('EXPIRE', KEYS[1], ARGV[4])
-return {1, entry}
+# KEYS: run. ARGV: request, ttl. → 1 | 0 (it exists). Its entry is queued after, then
+# recorded: a worker that reads the entry first finds the run.
+SUBMIT = (
+    LUA_NOW_MS
+    + """
+if redis.call('EXISTS', KEYS[1]) == 1 then return 0 end
+redis.call('HSET', KEYS[1], 'request', ARGV[1], 'status', 'queued', 'created_ms', now,
+           'attempts', 0, 'turns', 0)
+redis.call('EXPIRE', KEYS[1], ARGV[2])
+return 1
 """
+)
 
 # KEYS: run. ARGV: worker, ttl. A run still owned by another worker is taken over (its
 # owner stopped renewing it): a strike, until the run next finishes a turn. Its own owner
@@ -167,72 +173,64 @@ return event
 """
 )
 
-# KEYS: run, stream. ARGV: worker, group, entry. Renews the entry's claim (its idle time
-# restarts) only while the run is still ours. → -1 (not ours), 0, 1 (cancel requested)
-HEARTBEAT = """
-if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return -1 end
-redis.call('XCLAIM', KEYS[2], ARGV[2], ARGV[1], 0, ARGV[3], 'JUSTID')
-return redis.call('HEXISTS', KEYS[1], 'cancel')
-"""
-
-# KEYS: run, stream. ARGV: worker, group, entry, idle ms, failed ('1' | ''). Hands a run
-# back: its entry looks abandoned at once, so the next reclaim takes it. A worker shutting
-# down gives it up (not an attempt); one whose task for it failed counts a strike against
-# it now (whoever starts it next, this worker too). → 1, or 0 (not ours)
+# KEYS: run. ARGV: worker, failed ('1' | ''). Hands a run back (its entry is then marked
+# idle, so the next reclaim takes it). A worker shutting down gives it up (not an
+# attempt); one whose task for it failed counts a strike against it now (whoever starts
+# it next, this worker too). → 1, or 0 (not ours)
 RELEASE = """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return 0 end
 redis.call('HDEL', KEYS[1], 'owner')
-if ARGV[5] == '1' then
+if ARGV[2] == '1' then
   redis.call('HINCRBY', KEYS[1], 'strikes', 1)
   redis.call('HDEL', KEYS[1], 'taken_from')
 else
   redis.call('HINCRBY', KEYS[1], 'attempts', -1)
 end
-redis.call('XCLAIM', KEYS[2], ARGV[2], ARGV[1], 0, ARGV[3], 'IDLE', ARGV[4], 'JUSTID')
 return 1
 """
 
-# KEYS: stream. ARGV: worker, group, entries. Restarts the idle time of the entries still
-# pending with `worker` (one reclaimed by another meanwhile is left to it). → those entries
+# KEYS: stream. ARGV: worker, group, idle ms, entries. Sets the idle time of the entries
+# still pending with `worker` (one reclaimed by another meanwhile is left to it): 0 keeps
+# them from the next reclaim, past the visibility timeout hands them to it. → those entries
 KEEP = """
 local kept = {}
-for i = 3, #ARGV do
+for i = 4, #ARGV do
   local p = redis.call('XPENDING', KEYS[1], ARGV[2], ARGV[i], ARGV[i], 1)
   if p[1] and p[1][2] == ARGV[1] then
-    redis.call('XCLAIM', KEYS[1], ARGV[2], ARGV[1], 0, ARGV[i], 'JUSTID')
+    redis.call('XCLAIM', KEYS[1], ARGV[2], ARGV[1], 0, ARGV[i], 'IDLE', ARGV[3], 'JUSTID')
     table.insert(kept, ARGV[i])
   end
 end
 return kept
 """
 
-# KEYS: run, stream, events. ARGV: worker, _FINISH's, the final state. → 1, or 0 (not ours)
+# KEYS: run, events. ARGV: worker, _FINISH's, the final state. → {1, now}, or {0} (not ours)
 FINISH = (
     _FINISH
     + """
-if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return 0 end
-if ARGV[8] ~= '' then redis.call('HSET', KEYS[1], 'state', ARGV[8]) end
+if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return {0} end
+if ARGV[7] ~= '' then redis.call('HSET', KEYS[1], 'state', ARGV[7]) end
 finish(2)
-return 1
+return {1, now}
 """
 )
 
-# KEYS: run, stream, events. ARGV: the worker-less _FINISH's. A queued run ends here; a
-# running one is flagged for its worker. → 'missing' | 'cancelled' | 'requested' | status
+# KEYS: run, events. ARGV: _FINISH's. A queued run ends here; a running one is flagged for
+# its worker. → {'missing'} | {'cancelled', entry, now} | {'requested'} | {'finished'}
 CANCEL = (
     _FINISH
     + """
 local status = redis.call('HGET', KEYS[1], 'status')
-if not status then return 'missing' end
+if not status then return {'missing'} end
 if status == 'queued' then
   finish(1)
-  return 'cancelled'
+  return {'cancelled', redis.call('HGET', KEYS[1], 'entry') or '', now}
 end
 if status == 'running' then
   redis.call('HSET', KEYS[1], 'cancel', '1')
-  return 'requested'
+  return {'requested'}
 end
-return status
+return {'finished'}
 """
 )
 
@@ -342,15 +340,15 @@ class RunStore:
     """Runs in Redis, as typed operations. `ttl_s`: how long a run, its events and its
     images are kept (`ORCH_RUN_TTL_S`)."""
 
-    def __init__(self, redis: "Redis", *, ttl_s: int = RUN_TTL_S) -> None:
+    def __init__(self, redis: RedisClient, *, ttl_s: int = RUN_TTL_S) -> None:
         self.redis = redis
         self.ttl_s = ttl_s
         register = redis.register_script
         self._submit, self._start, self._checkpoint = (
             register(x) for x in (SUBMIT, START, CHECKPOINT)
         )
-        self._emit, self._heartbeat, self._release, self._refund, self._keep = (
-            register(x) for x in (EMIT, HEARTBEAT, RELEASE, REFUND, KEEP)
+        self._emit, self._release, self._refund, self._keep = (
+            register(x) for x in (EMIT, RELEASE, REFUND, KEEP)
         )
         self._finish, self._cancel = register(FINISH), register(CANCEL)
         self._admission = register(ADMISSION)
@@ -358,12 +356,19 @@ class RunStore:
     # Submitters
 
     async def submit(self, run_id: str, request: RunRequest, trace: dict[str, str]) -> bool:
-        """Queue a run; False when the id exists already (nothing more is queued)."""
-        reply = await self._submit(
-            keys=[run_key(run_id), STREAM],
-            args=[run_id, request.model_dump_json(), dumps(trace), self.ttl_s],
-        )
-        return int(reply[0]) == 1
+        """Queue a run; False when the id exists already (nothing more is queued). A
+        submit that fails leaves no run behind to wait for an entry never queued."""
+        key = run_key(run_id)
+        if int(await self._submit(keys=[key], args=[request.model_dump_json(), self.ttl_s])) == 0:
+            return False
+        try:
+            entry = await self.redis.xadd(STREAM, {"run": run_id, "trace": dumps(trace)})
+        except RedisError:
+            with contextlib.suppress(RedisError):
+                await self.redis.delete(key)
+            raise
+        await self.redis.hset(key, "entry", entry)
+        return True
 
     async def info(self, run_id: str) -> RunInfo:
         key = run_key(run_id)
@@ -425,9 +430,8 @@ class RunStore:
             "cancelled", "cancelled before a worker started it", queue_s=queue_s
         )
         answer = await self._cancel(
-            keys=[run_key(run_id), STREAM, events_key(run_id)],
+            keys=[run_key(run_id), events_key(run_id)],
             args=[
-                GROUP,
                 "cancelled",
                 result.model_dump_json(),
                 _finished(result),
@@ -435,8 +439,10 @@ class RunStore:
                 EVENTS_MAXLEN,
             ],
         )
-        outcome = answer.decode()
-        return outcome if outcome in ("missing", "cancelled", "requested") else "finished"
+        outcome: Cancelled = answer[0].decode()
+        if outcome == "cancelled":
+            await self._ended(_text(answer[1]), int(answer[2]))
+        return outcome
 
     async def finished(self, run_ids: Sequence[str]) -> set[str]:
         """Which of these runs have ended, or no longer exist (expired)."""
@@ -550,10 +556,7 @@ class RunStore:
     async def keep(self, worker: str, entries: Sequence[str]) -> set[str]:
         """Keep entries `worker` holds but has not started (their idle time restarts), so
         that no other worker reclaims them meanwhile: those still its own."""
-        if not entries:
-            return set()
-        kept = await self._keep(keys=[STREAM], args=[worker, GROUP, *entries])
-        return {_text(entry) for entry in kept}
+        return await self._set_idle(worker, entries, idle_ms=0)
 
     async def refund(self, run_id: str, worker: str) -> bool:
         """`worker` was alive when the run was taken from it: undo that take-over's strike."""
@@ -576,36 +579,41 @@ class RunStore:
         return added.decode() if isinstance(added, bytes) else None
 
     async def renew(self, worker: str, runs: Sequence[tuple[str, str]]) -> list[Claim]:
-        """Renew the claims of `runs` (run id, entry) in one round trip, in order."""
+        """Renew the claims of `runs` (run id, entry), in order: each is `lost` once
+        another worker owns it, else its entry's idle time restarts. Two round trips,
+        whatever the number of runs (the runs' shards are read in one pipeline)."""
         async with self.redis.pipeline(transaction=False) as pipe:
-            for run_id, entry in runs:
-                await self._heartbeat(
-                    keys=[run_key(run_id), STREAM], args=[worker, GROUP, entry], client=pipe
-                )
-            answers = await pipe.execute()
-        return [_claim(answer) for answer in answers]
+            for run_id, _ in runs:
+                pipe.hmget(run_key(run_id), ["owner", "cancel"])
+            replies = await pipe.execute()
+        mine = worker.encode()
+        claims: list[Claim] = [
+            "lost" if owner != mine else "cancel" if cancel else "held" for owner, cancel in replies
+        ]
+        held = [entry for (_, entry), claim in zip(runs, claims, strict=True) if claim != "lost"]
+        await self._set_idle(worker, held, idle_ms=0)
+        return claims
 
     async def release(
         self, run_id: str, worker: str, entry: str, *, idle_ms: int, failed: bool = False
     ) -> bool:
         """Hand a run back, resumed elsewhere at once: given up by a worker shutting down,
         or `failed` in its task (a strike against the run)."""
-        done = await self._release(
-            keys=[run_key(run_id), STREAM],
-            args=[worker, GROUP, entry, idle_ms, "1" if failed else ""],
-        )
-        return int(done) == 1
+        done = await self._release(keys=[run_key(run_id)], args=[worker, "1" if failed else ""])
+        if int(done) != 1:
+            return False
+        await self.hand_back(worker, entry, idle_ms=idle_ms)
+        return True
 
     async def finish(
-        self, run_id: str, worker: str, result: RunResult, state: RunState | None
+        self, run_id: str, worker: str, entry: str, result: RunResult, state: RunState | None
     ) -> bool:
-        """Store the result and the final state, ack the entry, append `run.finished`, in one
-        step; False when `worker` lost the run."""
+        """Store the result and the final state and append `run.finished`, in one step,
+        then ack `entry`; False when `worker` lost the run."""
         done = await self._finish(
-            keys=[run_key(run_id), STREAM, events_key(run_id)],
+            keys=[run_key(run_id), events_key(run_id)],
             args=[
                 worker,
-                GROUP,
                 result.status,
                 result.model_dump_json(),
                 _finished(result),
@@ -614,7 +622,10 @@ class RunStore:
                 state.model_dump_json() if state is not None else "",
             ],
         )
-        return int(done) == 1
+        if int(done[0]) != 1:
+            return False
+        await self._ended(entry, int(done[1]))
+        return True
 
     async def drop(self, entry: str) -> None:
         async with self.redis.pipeline(transaction=True) as pipe:
@@ -622,9 +633,28 @@ class RunStore:
             pipe.xdel(STREAM, entry)
             await pipe.execute()
 
+    async def _ended(self, entry: str, now_ms: int) -> None:
+        """A run ended at `now_ms`: its entry acked and deleted (none yet: cancelled as it
+        was queued, and dropped when read), and counted in the drain rate."""
+        done = f"{FINISHED}{now_ms // BUCKET_MS}"
+        async with self.redis.pipeline(transaction=True) as pipe:
+            if entry:
+                pipe.xack(STREAM, GROUP, entry)
+                pipe.xdel(STREAM, entry)
+            pipe.incr(done)
+            pipe.pexpire(done, DRAIN_WINDOW_MS + 2 * BUCKET_MS)
+            await pipe.execute()
+
     async def hand_back(self, worker: str, entry: str, *, idle_ms: int) -> None:
-        """An entry `worker` won't run: marked idle, so the next reclaim anywhere takes it."""
-        await self.redis.xclaim(STREAM, GROUP, worker, 0, [entry], idle=idle_ms, justid=True)
+        """An entry `worker` won't run: marked idle, so the next reclaim anywhere takes it
+        (unless another worker reclaimed it already)."""
+        await self._set_idle(worker, [entry], idle_ms=idle_ms)
+
+    async def _set_idle(self, worker: str, entries: Sequence[str], *, idle_ms: int) -> set[str]:
+        if not entries:
+            return set()
+        kept = await self._keep(keys=[STREAM], args=[worker, GROUP, idle_ms, *entries])
+        return {_text(entry) for entry in kept}
 
     async def publish(self, worker: str, *, alive_ms: int) -> tuple[int, int]:
         """Mark `worker` alive for `alive_ms`, forget the dead; the group's (lag, pending)."""

@@ -1,4 +1,4 @@
-"""The durable worker: runs from the `hx:runs` stream, checkpointed, renewed, reclaimed.
+"""The durable worker: runs from the `hx:{runs}` stream, checkpointed, renewed, reclaimed.
 
 A worker reads new entries through the consumer group (never more than
 `ORCH_CONCURRENCY` runs at once) and, every `ORCH_HEARTBEAT_S`:
@@ -11,7 +11,7 @@ A worker reads new entries through the consumer group (never more than
   its last strike is tried alone (this worker takes nothing else until it is), so that a
   run that takes its worker down fails by itself, not the runs resumed beside it;
 - stops any run another worker took over from it (it had stalled past the timeout);
-- publishes the queue's backlog and its own liveness (`hx:workers`).
+- publishes the queue's backlog and its own liveness (`hx:{runs}:workers`).
 
 On shutdown it stops reading, lets running runs finish for `ORCH_DRAIN_TIMEOUT_S`, then
 hands the rest back so another worker resumes them at once.
@@ -31,11 +31,11 @@ from dataclasses import dataclass, field
 from opentelemetry import context as otel_context
 from opentelemetry import propagate
 from pydantic import ValidationError
-from redis.asyncio import Redis
 from redis.exceptions import RedisError, ResponseError
 
 from hypereyes.images import release_memory
 from hypereyes.imagestore import ImageStore
+from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator import events, metrics
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.engine import Engine, RunAbandoned, RunHooks, result_of
@@ -59,10 +59,12 @@ class _Active:
     alone: bool = False
     """On its last strike: held until it can run alone, then run alone."""
     lost: bool = False
+    ending: bool = False
+    """Its result stored: no longer ours in Redis, its entry about to be acked."""
 
 
 class Worker:
-    def __init__(self, settings: OrchestratorSettings, redis: "Redis", engine: Engine) -> None:
+    def __init__(self, settings: OrchestratorSettings, redis: RedisClient, engine: Engine) -> None:
         self.name = settings.ORCH_WORKER_NAME or (
             f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
         )
@@ -277,7 +279,8 @@ class Worker:
         await self._finish(active, None, RunResult.empty("failed", error))
 
     async def _finish(self, active: _Active, state: RunState | None, result: RunResult) -> None:
-        if not await self._store.finish(active.run_id, self.name, result, state):
+        active.ending = True
+        if not await self._store.finish(active.run_id, self.name, active.entry, result, state):
             active.lost = True
             metrics.FENCED.labels("finish").inc()
             raise RunAbandoned("another worker took the run over")
@@ -344,7 +347,7 @@ class Worker:
             if a.entry not in kept and a.task is not None:  # reclaimed while this worker stalled
                 a.lost = True
                 a.task.cancel()
-        held = [a for a in self._active.values() if a.started and not a.lost]
+        held = [a for a in self._active.values() if a.started and not (a.lost or a.ending)]
         if not held:
             return
         claims = await self._store.renew(self.name, [(a.run_id, a.entry) for a in held])

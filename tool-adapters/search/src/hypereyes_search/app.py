@@ -11,13 +11,12 @@ from typing import Any
 from fastapi import FastAPI, Response
 from fastapi.responses import JSONResponse
 from opentelemetry import trace
-from redis.asyncio import Redis
 from redis.exceptions import RedisError
 
 from hypereyes.body_limit import BodySizeLimit
 from hypereyes.errors import ErrorResponse, error_response, install_error_handlers
 from hypereyes.imagestore import ImageStore
-from hypereyes.redis_client import create_redis
+from hypereyes.redis_client import RedisClient, create_redis
 from hypereyes.telemetry import mount_metrics
 from hypereyes_search import __version__, metrics
 from hypereyes_search.api import SearchRequest, SearchResponse
@@ -37,7 +36,7 @@ _tracer = trace.get_tracer(__name__)
 
 @dataclass
 class _State:
-    redis: Redis
+    redis: RedisClient
     limiter: InflightLimiter
     backend: Backend
     images: ImageStore

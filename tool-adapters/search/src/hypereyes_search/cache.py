@@ -4,8 +4,10 @@ Key: `hx:search:v1:{backend}:{kind}:{digest}`, the digest a sha256 over the norm
 query (or the image's sha256), `top_k` and the backend's result-affecting options. The
 SerpAPI key is never part of it. Values are JSON `{"stored_at": unix_s, "items": [...]}`.
 
-A key being fetched has a single-flight lock beside it, `hx:search:v1:lock:…`, held by a
-random token; storing the result and releasing the lock is one round trip.
+A key being fetched has a single-flight lock beside it, `hx:search:v1:lock:{key}` (the
+braces literal, a hash tag: on a Redis Cluster the lock shares its key's shard, so one
+script reads the one and takes the other), held by a random token; storing the result and
+releasing the lock is one round trip.
 
 Modes: `normal` stores with the kind's TTL; `record` stores with no TTL, keeping every
 result for a reproducible evaluation set; `replay` never stores and never goes upstream.
@@ -24,8 +26,8 @@ import uuid
 from typing import Any, Literal
 
 from pydantic import BaseModel, ValidationError
-from redis.asyncio import Redis
 
+from hypereyes.redis_client import RedisClient
 from hypereyes_search.api import CacheControl, SearchItem
 
 log = logging.getLogger(__name__)
@@ -83,7 +85,7 @@ def _parse(key: str, value: bytes | str) -> CachedResult | None:
 class SearchCache:
     def __init__(
         self,
-        redis: "Redis",
+        redis: RedisClient,
         *,
         backend: str,
         backend_options: dict[str, Any],
@@ -119,13 +121,17 @@ class SearchCache:
 
     @staticmethod
     def lock_key(key: str) -> str:
-        """The single-flight lock of a cache key: `hx:search:v1:lock:…`."""
-        return _PREFIX + "lock:" + key.removeprefix(_PREFIX)
+        """The single-flight lock of a cache key: `hx:search:v1:lock:{key}`."""
+        return f"{_PREFIX}lock:{{{key}}}"
 
     async def get_many(self, keys: list[str]) -> list[CachedResult | None]:
+        """One round trip (a pipeline, not MGET: the keys are on any shard of a cluster)."""
         if not keys:
             return []
-        values = await self._redis.mget(keys)
+        async with self._redis.pipeline(transaction=False) as pipe:
+            for key in keys:
+                pipe.get(key)
+            values = await pipe.execute()
         return [None if v is None else _parse(key, v) for key, v in zip(keys, values, strict=True)]
 
     async def get(self, key: str) -> CachedResult | None:

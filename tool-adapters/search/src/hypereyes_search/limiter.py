@@ -23,9 +23,7 @@ from collections import deque
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
-from redis.asyncio import Redis
-
-from hypereyes.redis_client import LUA_NOW_MS
+from hypereyes.redis_client import LUA_NOW_MS, RedisClient
 from hypereyes_search import metrics
 
 log = logging.getLogger(__name__)
@@ -91,7 +89,7 @@ class _Waiter:
 class InflightLimiter:
     def __init__(
         self,
-        redis: "Redis",
+        redis: RedisClient,
         *,
         limit: int,
         lease_ttl_s: float,
