@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from http import HTTPStatus
-from typing import Any
+from typing import Any, ClassVar
 from urllib.parse import quote, urlencode
 
 import httpx
@@ -163,6 +163,7 @@ def reset_state() -> None:
     CONFIG.clear()
     CONFIG.update(copy.deepcopy(DEFAULT_CONFIG))
     STATS.reset()
+    _Flight.open.clear()
 
 
 # --------------------------------------------------------------------------- helpers
@@ -246,14 +247,31 @@ def _delay_ms(engine: str) -> float:
 class _Flight:
     """One search in flight, from its start until its answer or its caller hanging up."""
 
-    def __init__(self) -> None:
-        self._open = True
+    open: ClassVar[set[_Flight]] = set()
+
+    def __init__(self, request: Request) -> None:
+        # A caller that timed out, hung up and at once sent its next search is one search
+        # in flight, not two: a hang-up read in the same batch of I/O as this request is
+        # known to the server already (its connection is closing), though the task that
+        # would count it out has not run yet. Those are counted out first, with no await.
+        for flight in list(_Flight.open):
+            if flight._disconnected():
+                flight.end()
+        self._cycle = getattr(request.receive, "__self__", None)
+        _Flight.open.add(self)
         STATS.inflight += 1
         STATS.peak_inflight = max(STATS.peak_inflight, STATS.inflight)
 
+    def _disconnected(self) -> bool:
+        """The caller hung up, as far as the server has read (uvicorn's request cycle:
+        its transport closes as the hang-up is read, `disconnected` is set a turn later)."""
+        transport = getattr(self._cycle, "transport", None)
+        closing = transport is not None and transport.is_closing()
+        return closing or bool(getattr(self._cycle, "disconnected", False))
+
     def end(self) -> None:
-        if self._open:
-            self._open = False
+        if self in _Flight.open:
+            _Flight.open.discard(self)
             STATS.inflight -= 1
 
 
@@ -478,7 +496,7 @@ async def search(request: Request) -> JSONResponse:
     value = params.get(param, "") if param else ""
 
     # All accounting and decisions happen before the first await (atomic under asyncio).
-    flight = _Flight()
+    flight = _Flight(request)
     STATS.requests += 1
     STATS.by_engine[engine] += 1
     if value:

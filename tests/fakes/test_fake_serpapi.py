@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import importlib.util
 import socket
@@ -40,8 +41,9 @@ KEY = "test-key"
 IMAGE = b"\x89PNG\r\n\x1a\n fake image bytes for the lens test"
 
 
-def _serve(asgi_app: Any) -> Iterator[str]:
-    """Run an ASGI app on a real uvicorn server in a thread; yield its base URL."""
+@contextlib.contextmanager
+def _running(asgi_app: Any) -> Iterator[tuple[str, uvicorn.Server]]:
+    """Run an ASGI app on a real uvicorn server in a thread: its base URL and server."""
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
@@ -52,10 +54,17 @@ def _serve(asgi_app: Any) -> Iterator[str]:
     while not server.started and time.monotonic() < deadline:
         time.sleep(0.01)
     assert server.started
-    yield f"http://127.0.0.1:{port}"
-    server.should_exit = True
-    thread.join(timeout=10)
-    sock.close()
+    try:
+        yield f"http://127.0.0.1:{port}", server
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+        sock.close()
+
+
+def _serve(asgi_app: Any) -> Iterator[str]:
+    with _running(asgi_app) as (url, _):
+        yield url
 
 
 @pytest.fixture(scope="module")
@@ -186,6 +195,35 @@ def test_failures_drawn_from_several_statuses_and_hangs(client: httpx.Client) ->
     assert client.get("/_control/stats").json()["inflight"] == 0
     assert _search(client, q="answers").status_code == 200
     assert client.post("/_control/config", json={"fail_statuses": [200]}).status_code == 400
+
+
+def test_a_caller_that_hangs_up_and_asks_again_is_one_search_in_flight() -> None:
+    """A hang-up the server has read when a search starts is counted out before that
+    search counts in, though the task that would notice it has not run yet: the server's
+    loop is held while a search arrives and the caller of a hanging one hangs up, so it
+    reads both at once."""
+    request = "GET /search.json?api_key={key}&q={q} HTTP/1.1\r\nHost: fake\r\n\r\n"
+    with _running(fake.app) as (url, server), httpx.Client(base_url=url) as client:
+        client.post("/_control/reset")
+        client.post("/_control/config", json={"hang_rate": 1, "hang_ms": 30_000})
+        address = ("127.0.0.1", server.servers[0].sockets[0].getsockname()[1])
+        left, again = socket.create_connection(address), socket.create_connection(address)
+        try:
+            left.sendall(request.format(key=KEY, q="hangs").encode())
+            deadline = time.monotonic() + 5
+            while client.get("/_control/stats").json()["inflight"] < 1:
+                assert time.monotonic() < deadline, "the first search never started"
+                time.sleep(0.01)
+            client.post("/_control/config", json={"hang_rate": 0})
+            server.servers[0].get_loop().call_soon_threadsafe(time.sleep, 0.3)
+            time.sleep(0.05)  # the loop is asleep: what follows is read in one batch
+            again.sendall(request.format(key=KEY, q="again").encode())
+            left.close()
+            assert again.recv(65536).startswith(b"HTTP/1.1 200")
+        finally:
+            left.close()
+            again.close()
+        assert client.get("/_control/stats").json()["peak_inflight"] == 1
 
 
 def test_peak_inflight_with_concurrency() -> None:
