@@ -1,6 +1,7 @@
 """The whole stack on a 3-primary Redis Cluster (REDIS_CLUSTER=true): every kind of ask,
-cancellation, the search cache, a worker killed mid-run; runs spread over the shards,
-each run whole on one, the queue on one."""
+cancellation, the search cache, the global search cap and single-flight across adapter
+replicas, the gateway's per-key limits, a worker killed mid-run; runs spread over the
+shards, each run whole on one, the queue on one."""
 
 import asyncio
 import base64
@@ -23,6 +24,7 @@ from hypereyes.settings import ServiceSettings
 from hypereyes_cli.supervisor import Process
 from hypereyes_gateway.auth import digest
 from hypereyes_orchestrator.store import STREAM, WORKERS, events_key, run_key
+from hypereyes_search.client import SearchClient, text
 from tests.cluster import redis_cluster
 from tests.procs import (
     Processes,
@@ -121,6 +123,59 @@ async def test_the_cluster_client_waits_for_a_connection_and_never_opens_more(
     refused = [r for r in results if isinstance(r, redis.ConnectionError)]
     assert len(refused) == 1 and "no Redis connection came free" in str(refused[0]), results
     await impatient.aclose()
+
+
+async def test_the_search_cap_and_single_flight_hold_across_replicas_on_a_cluster(
+    nodes: list[str], serpapi_env: dict[str, str], fake_serpapi: str, processes: Processes
+) -> None:
+    """Two adapters on the cluster, 200 searches, a cap of 8: never more than 8 upstream at
+    once, and the cap used; one search asked by every batch at once goes upstream once."""
+    httpx.post(f"{fake_serpapi}/_control/config", json={"latency_ms": 100}).raise_for_status()
+    env = {**serpapi_env, "REDIS_URL": nodes[2], "REDIS_CLUSTER": "true"}
+    replicas = [
+        processes.keep(start_search_adapter({**env, "SEARCH_MAX_INFLIGHT": "8"}))[1]
+        for _ in range(2)
+    ]
+    batches = [[text("shared"), *(text(f"query {b}-{i}") for i in range(24))] for b in range(8)]
+    clients = [SearchClient(url) for url in replicas]
+    try:
+        responses = await asyncio.gather(
+            *(clients[b % 2].search(batch) for b, batch in enumerate(batches))
+        )
+    finally:
+        await asyncio.gather(*(client.aclose() for client in clients))
+    results = [result for response in responses for result in response.results]
+    assert all(r.error is None and r.items for r in results), results
+    stats = httpx.get(f"{fake_serpapi}/_control/stats").json()
+    assert stats["queries"].count("shared") == 1, stats["queries"].count("shared")
+    assert stats["requests"] == 1 + 8 * 24
+    assert 6 <= stats["peak_inflight"] <= 8, stats["peak_inflight"]
+
+
+async def test_a_keys_limits_hold_on_a_cluster(stack: ClusterStack, processes: Processes) -> None:
+    """A key's concurrent runs and requests per minute, counted on the cluster: one run at
+    a time, then three requests a minute; each refusal a 429 with Retry-After."""
+    env = {
+        "REDIS_URL": stack.nodes[0],
+        "REDIS_CLUSTER": "true",
+        "HYPEREYES_API_KEYS": digest(KEY),
+        "GATEWAY_MAX_CONCURRENT_RUNS": "1",
+        "GATEWAY_RATE_LIMIT_RPM": "3",
+    }
+    _, gateway = processes.keep(start_gateway(env))
+    async with httpx.AsyncClient(base_url=gateway, headers=HEADERS, timeout=60) as http:
+        body = {**mosaic_ask(0), "options": {"stream": True}}
+        async with http.stream("POST", "/v1/ask", json=body) as stream:
+            events = frames(stream)
+            await until_started(events)
+            refused = await http.post("/v1/ask", json={"question": "Who built it?"})
+            assert refused.status_code == 429 and refused.headers["retry-after"], refused.text
+            assert [event async for event, _, _ in events][-1] == "run.finished"
+        accepted = await http.post("/v1/ask", json={"question": "Who built it?"})
+        assert accepted.status_code == 200, accepted.text  # its slot is free again
+        limited = await http.post("/v1/ask", json={"question": "Who built it?"})
+        assert limited.status_code == 429 and limited.headers["retry-after"], limited.text
+        assert "per minute" in limited.json()["error"]["message"], limited.text
 
 
 def mosaic_ask(index: int = 0) -> dict[str, object]:

@@ -22,6 +22,7 @@ from demo.mosaics import HERE, MOSAICS
 from hypereyes.images import content_hash
 from hypereyes.imagestore import ImageStore
 from hypereyes_cli.supervisor import Process, RedisServer
+from hypereyes_orchestrator.api import RunRequest
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.events import (
     EVENT,
@@ -34,7 +35,7 @@ from hypereyes_orchestrator.events import (
     TurnStarted,
 )
 from hypereyes_orchestrator.export import export_run
-from hypereyes_orchestrator.store import RunStore, events_key, run_key
+from hypereyes_orchestrator.store import STREAM, RunStore, events_key, run_key
 from tests.procs import Processes, start_policy_sim, start_worker
 from tests.waits import eventually
 
@@ -600,17 +601,40 @@ async def test_strikes_fall_on_take_overs_and_failures_not_on_a_worker_resuming_
     async def strikes() -> int:
         return int(await redis_async.hget(run_key(run_id), "strikes") or 0)
 
-    first = await store.start(run_id, "w1")
+    first = await store.start(run_id, "w1", entry)
     assert first is not None and not first.taken_over
     assert await store.strikes_if_taken_over(run_id, "w1") is None
-    again = await store.start(run_id, "w1")
+    again = await store.start(run_id, "w1", entry)
     assert again is not None and not again.taken_over and await strikes() == 0
 
     assert await store.strikes_if_taken_over(run_id, "w2") == 0
-    taken = await store.start(run_id, "w2")
+    taken = await store.start(run_id, "w2", entry)
     assert taken is not None and taken.taken_over and await strikes() == 1
 
     assert await store.release(run_id, "w2", entry, idle_ms=10_000, failed=True)
     assert await strikes() == 2 and await owner(redis_async, run_id) is None
-    after = await store.start(run_id, "w2")  # the failure was counted once, at the release
+    after = await store.start(run_id, "w2", entry)  # the failure was counted once, at the release
     assert after is not None and not after.taken_over and await strikes() == 2
+
+
+async def test_a_run_has_one_entry_and_a_submit_left_half_done_is_queued_by_its_retry(
+    redis_async: Redis,
+) -> None:
+    """A submit whose entry was never queued (it failed after creating the run) is queued
+    by the same submit tried again, once; a second entry of a run starts nothing."""
+    store = RunStore(redis_async)
+    await store.ensure_group()
+    request = RunRequest(question=QUESTION, images=[])
+    await store._submit(keys=[run_key("half")], args=[request.model_dump_json(), 60])
+    assert await store.status("half") == "queued"
+    assert await store.submit("half", request, {})  # the retry queues it
+    assert not await store.submit("half", request, {})  # and only once
+    (delivery,) = await store.deliveries("w1", 10, block_ms=100)
+    assert delivery.run_id == "half"
+
+    added = await redis_async.xadd(STREAM, {"run": "half", "trace": "{}"})
+    extra = added.decode() if isinstance(added, bytes) else added
+    (stale,) = await store.deliveries("w2", 10, block_ms=100)
+    assert stale.entry == extra and await store.start("half", "w2", extra) is None
+    started = await store.start("half", "w1", delivery.entry)
+    assert started is not None and not started.taken_over

@@ -9,10 +9,13 @@ and the key's concurrent runs are within bounds), and only then is anything stor
 queued. A refusal at any step leaves nothing behind.
 """
 
+import contextlib
 import math
 import uuid
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
+
+from redis.exceptions import RedisError
 
 from hypereyes.images import content_hash, pixels
 from hypereyes.imagestore import ImageStore
@@ -122,9 +125,14 @@ class Gateway:
             if not await self._sessions.save(session):
                 await self._limits.end_run(key_id, run_id)
                 raise _busy(None)
-        await self._runs.submit(
-            follow_up(asked, history), images, ask.options, run_id=run_id, metadata=metadata
-        )
+        try:
+            await self._runs.submit(
+                follow_up(asked, history), images, ask.options, run_id=run_id, metadata=metadata
+            )
+        except BaseException:  # not queued: its slot is the key's again
+            with contextlib.suppress(RedisError):
+                await self._limits.end_run(key_id, run_id)
+            raise
         metrics.RUNS.labels(ask.api).inc()
         return Submitted(run_id, metadata.get("session_id"))
 

@@ -16,6 +16,8 @@ from typing import Any
 
 from redis.asyncio import BlockingConnectionPool, ConnectionPool, Redis, RedisCluster
 from redis.asyncio.cluster import ClusterPipeline
+from redis.asyncio.retry import Retry
+from redis.backoff import NoBackoff
 from redis.exceptions import ConnectionError
 
 from hypereyes.settings import ServiceSettings
@@ -43,8 +45,14 @@ def create_redis(settings: ServiceSettings, *, name: str | None = None) -> Redis
         "client_name": name,
     }
     if settings.REDIS_CLUSTER:
+        # No command sent again on a connection error or timeout, as on a single Redis:
+        # a write may have been done before its connection died (our callers retry where
+        # that is safe). Redirections (MOVED, ASK) are still followed.
         return WaitingCluster.from_url(
-            settings.REDIS_URL, pool_timeout_s=settings.REDIS_POOL_TIMEOUT_S, **common
+            settings.REDIS_URL,
+            pool_timeout_s=settings.REDIS_POOL_TIMEOUT_S,
+            retry=Retry(NoBackoff(), 0),
+            **common,
         )
     pool = BlockingConnectionPool.from_url(
         settings.REDIS_URL, timeout=settings.REDIS_POOL_TIMEOUT_S, **common
@@ -73,7 +81,10 @@ class WaitingCluster(RedisCluster):
             yield
             return
         try:
-            await asyncio.wait_for(self._free.acquire(), self._pool_timeout_s)
+            # Not `asyncio.wait_for`: on Python 3.11 it swallows a cancel that comes as the
+            # semaphore is acquired, and a cancelled caller would then go on for good.
+            async with asyncio.timeout(self._pool_timeout_s):
+                await self._free.acquire()
         except TimeoutError:
             raise ConnectionError("no Redis connection came free in time") from None
         token = _HOLDING.set(True)

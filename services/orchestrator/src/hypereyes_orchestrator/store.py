@@ -98,30 +98,49 @@ end
 """
 )
 
-# KEYS: run. ARGV: request, ttl. → 1 | 0 (it exists). Its entry is queued after, then
-# recorded: a worker that reads the entry first finds the run.
+# KEYS: run. ARGV: request, ttl. → 'new' | 'enqueue' (it exists, queued, with no entry
+# yet: a submit that failed half-way, tried again) | 'exists'. Its entry is queued after,
+# then bound (BIND): a worker that reads the entry first finds the run.
 SUBMIT = (
     LUA_NOW_MS
     + """
-if redis.call('EXISTS', KEYS[1]) == 1 then return 0 end
+if redis.call('EXISTS', KEYS[1]) == 1 then
+  local f = redis.call('HMGET', KEYS[1], 'status', 'entry')
+  if f[1] == 'queued' and not f[2] then return 'enqueue' end
+  return 'exists'
+end
 redis.call('HSET', KEYS[1], 'request', ARGV[1], 'status', 'queued', 'created_ms', now,
            'attempts', 0, 'turns', 0)
 redis.call('EXPIRE', KEYS[1], ARGV[2])
-return 1
+return 'new'
 """
 )
 
-# KEYS: run. ARGV: worker, ttl. A run still owned by another worker is taken over (its
-# owner stopped renewing it): a strike, until the run next finishes a turn. Its own owner
-# starting it again (it left it when Redis failed) takes nothing over.
-# → {'missing'} | {'done'} | {'run', attempts, now, request, state, created_ms, cancel,
-# strikes, taken over (1 | 0)}
+# KEYS: run. ARGV: entry. A run has one entry for good: the first bound (here, or by the
+# worker that starts it). → 1, or 0 (another is, or the run is gone: this one is extra)
+BIND = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+local bound = redis.call('HGET', KEYS[1], 'entry')
+if bound then return bound == ARGV[1] and 1 or 0 end
+redis.call('HSET', KEYS[1], 'entry', ARGV[1])
+return 1
+"""
+
+# KEYS: run. ARGV: worker, ttl, entry. A run still owned by another worker is taken over
+# (its owner stopped renewing it): a strike, until the run next finishes a turn. Its own
+# owner starting it again (it left it when Redis failed) takes nothing over. An entry
+# other than the run's own (queued twice) starts nothing.
+# → {'missing'} | {'done'} | {'stale'} | {'run', attempts, now, request, state,
+# created_ms, cancel, strikes, taken over (1 | 0)}
 START = (
     LUA_NOW_MS
     + """
 local status = redis.call('HGET', KEYS[1], 'status')
 if not status then return {'missing'} end
 if status ~= 'queued' and status ~= 'running' then return {'done'} end
+local bound = redis.call('HGET', KEYS[1], 'entry')
+if bound and bound ~= ARGV[3] then return {'stale'} end
+if not bound then redis.call('HSET', KEYS[1], 'entry', ARGV[3]) end
 local owner = redis.call('HGET', KEYS[1], 'owner')
 local taken = 0
 if status == 'running' and owner and owner ~= ARGV[1] then
@@ -350,24 +369,29 @@ class RunStore:
         self._emit, self._release, self._refund, self._keep = (
             register(x) for x in (EMIT, RELEASE, REFUND, KEEP)
         )
-        self._finish, self._cancel = register(FINISH), register(CANCEL)
+        self._finish, self._cancel, self._bind = register(FINISH), register(CANCEL), register(BIND)
         self._admission = register(ADMISSION)
 
     # Submitters
 
     async def submit(self, run_id: str, request: RunRequest, trace: dict[str, str]) -> bool:
         """Queue a run; False when the id exists already (nothing more is queued). A
-        submit that fails leaves no run behind to wait for an entry never queued."""
+        submit that fails leaves no run behind to wait for an entry never queued (or, when
+        even that fails, one that the same submit tried again queues)."""
         key = run_key(run_id)
-        if int(await self._submit(keys=[key], args=[request.model_dump_json(), self.ttl_s])) == 0:
+        made = _text(await self._submit(keys=[key], args=[request.model_dump_json(), self.ttl_s]))
+        if made == "exists":
             return False
         try:
-            entry = await self.redis.xadd(STREAM, {"run": run_id, "trace": dumps(trace)})
-        except RedisError:
-            with contextlib.suppress(RedisError):
-                await self.redis.delete(key)
+            entry = _text(await self.redis.xadd(STREAM, {"run": run_id, "trace": dumps(trace)}))
+        except BaseException:  # a Redis error, or the submitter cancelled
+            if made == "new":
+                with contextlib.suppress(RedisError):
+                    await self.redis.delete(key)
             raise
-        await self.redis.hset(key, "entry", entry)
+        if int(await self._bind(keys=[key], args=[entry])) == 0:
+            await self.drop(entry)  # a submit beside this one queued the run first
+            return False
         return True
 
     async def info(self, run_id: str) -> RunInfo:
@@ -526,10 +550,10 @@ class RunStore:
         )
         return _text(next_cursor), [_delivery(entry, fields) for entry, fields in claimed]
 
-    async def start(self, run_id: str, worker: str) -> Started | None:
-        """Take the run for `worker`; None when it finished (say, cancelled while queued)
-        or no longer exists."""
-        reply = await self._start(keys=[run_key(run_id)], args=[worker, self.ttl_s])
+    async def start(self, run_id: str, worker: str, entry: str) -> Started | None:
+        """Take the run for `worker`, delivered as `entry`; None when it finished (say,
+        cancelled while queued), no longer exists, or `entry` is not its own."""
+        reply = await self._start(keys=[run_key(run_id)], args=[worker, self.ttl_s, entry])
         if reply[0] != b"run":
             return None
         return Started(
@@ -580,8 +604,10 @@ class RunStore:
 
     async def renew(self, worker: str, runs: Sequence[tuple[str, str]]) -> list[Claim]:
         """Renew the claims of `runs` (run id, entry), in order: each is `lost` once
-        another worker owns it, else its entry's idle time restarts. Two round trips,
-        whatever the number of runs (the runs' shards are read in one pipeline)."""
+        another worker owns it, else its entry is `worker`'s again with its idle time
+        restarted (even if another worker reclaimed it meanwhile: the run is still this
+        one's, and that worker will find it so). Two round trips, whatever the number of
+        runs (the runs' shards are read in one pipeline)."""
         async with self.redis.pipeline(transaction=False) as pipe:
             for run_id, _ in runs:
                 pipe.hmget(run_key(run_id), ["owner", "cancel"])
@@ -590,8 +616,9 @@ class RunStore:
         claims: list[Claim] = [
             "lost" if owner != mine else "cancel" if cancel else "held" for owner, cancel in replies
         ]
-        held = [entry for (_, entry), claim in zip(runs, claims, strict=True) if claim != "lost"]
-        await self._set_idle(worker, held, idle_ms=0)
+        held: list[Any] = [e for (_, e), claim in zip(runs, claims, strict=True) if claim != "lost"]
+        if held:
+            await self.redis.xclaim(STREAM, GROUP, worker, 0, held, justid=True)
         return claims
 
     async def release(

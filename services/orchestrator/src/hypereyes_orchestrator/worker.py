@@ -60,7 +60,7 @@ class _Active:
     """On its last strike: held until it can run alone, then run alone."""
     lost: bool = False
     ending: bool = False
-    """Its result stored: no longer ours in Redis, its entry about to be acked."""
+    """Being finished or handed back: no longer renewed, its loss no longer a take-over."""
 
 
 class Worker:
@@ -220,8 +220,8 @@ class Worker:
     async def _run(self, active: _Active) -> None:
         if active.reclaimed:
             await self._alone(active)
-        started = await self._store.start(active.run_id, self.name)
-        if started is None:  # finished (say, cancelled while queued) or expired
+        started = await self._store.start(active.run_id, self.name, active.entry)
+        if started is None:  # finished (say, cancelled while queued), expired, or queued twice
             await self._store.drop(active.entry)
             return
         active.started = True
@@ -312,6 +312,7 @@ class Worker:
             active.cancel.set()
 
     async def _release(self, active: _Active, *, failed: bool = False) -> None:
+        active.ending = True
         if not active.started:  # not started here: its entry, marked idle, goes to the next reclaim
             with contextlib.suppress(RedisError):
                 await self._store.hand_back(self.name, active.entry, idle_ms=self._idle_ms + 1)
@@ -352,6 +353,8 @@ class Worker:
             return
         claims = await self._store.renew(self.name, [(a.run_id, a.entry) for a in held])
         for a, claim in zip(held, claims, strict=True):
+            if a.ending:  # finished or handed back while this renewal was under way
+                continue
             if claim == "lost" and a.task is not None:
                 a.lost = True
                 metrics.FENCED.labels("renew").inc()
@@ -379,7 +382,8 @@ class Worker:
     @staticmethod
     async def _wait(event: asyncio.Event, timeout_s: float) -> None:
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(event.wait(), timeout_s)
+            async with asyncio.timeout(timeout_s):  # not wait_for: it can swallow a cancel
+                await event.wait()
 
 
 @dataclass
