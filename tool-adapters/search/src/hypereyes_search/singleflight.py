@@ -78,17 +78,23 @@ class SingleFlight:
 
     async def _holding(self, key: str, token: str, fetch: Fetch) -> list[SearchItem]:
         """`fetch()`, the lock renewed every third of its lease meanwhile."""
-        renewer = asyncio.create_task(self._renew(key, token))
+        done = asyncio.Event()
+        renewer = asyncio.create_task(self._renew(key, token, done))
         try:
             return await fetch()
         finally:
+            done.set()
             renewer.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await renewer
 
-    async def _renew(self, key: str, token: str) -> None:
-        while True:
+    async def _renew(self, key: str, token: str, done: asyncio.Event) -> None:
+        # `done` as well as the cancel: a cancel swallowed inside a Redis call (an inner
+        # `wait_for` on Python 3.11 can) would otherwise keep it, and its leader, forever.
+        while not done.is_set():
             await asyncio.sleep(self._lease_ms / 3000)
+            if done.is_set():
+                return
             try:
                 if not await self._cache.renew_lock(key, token, self._lease_ms):
                     return  # lapsed (a stall, Redis lost it): another may lead now
