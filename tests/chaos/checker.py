@@ -13,13 +13,10 @@ from dataclasses import dataclass, field
 
 from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import RunInfo
-from hypereyes_orchestrator.store import RunStore, events_key
+from hypereyes_orchestrator.store import RunStore, events_key, run_id_of
 from hypereyes_policy_sim.requestlog import Answered, digest
 from tests.chaos.driver import TAG, Attempt, Client
 from tests.chaos.stack import SEARCH_CAP
-
-_RUN_KEY = re.compile(r"hx:run:\{(.+)\}")
-"""A run's record (`run_key`), not its events' or channel's keys."""
 
 
 @dataclass(frozen=True)
@@ -37,7 +34,7 @@ class StoredRun:
 async def run_ids(redis: RedisClient) -> list[str]:
     """Every run in the store (`hx:run:{id}`; not its events' or channel's keys)."""
     keys = [bytes(k).decode() async for k in redis.scan_iter(match="hx:run:*", count=1000)]
-    return [m[1] for key in keys if (m := _RUN_KEY.fullmatch(key))]
+    return [run_id for key in keys if (run_id := run_id_of(key)) is not None]
 
 
 async def read_runs(redis: RedisClient) -> list[StoredRun]:

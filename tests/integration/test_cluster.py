@@ -23,7 +23,7 @@ from hypereyes.redis_client import create_redis
 from hypereyes.settings import ServiceSettings
 from hypereyes_cli.supervisor import Process
 from hypereyes_gateway.auth import digest
-from hypereyes_orchestrator.store import STREAM, WORKERS, events_key, run_key
+from hypereyes_orchestrator.store import STREAM, WORKERS, events_key, run_id_of, run_key
 from hypereyes_search.client import SearchClient, text
 from tests.cluster import redis_cluster
 from tests.procs import (
@@ -272,7 +272,7 @@ async def test_runs_spread_over_every_shard_each_whole_on_one_the_queue_on_one(
     for run_id in ids:
         (shard,) = [keys for keys in held if run_key(run_id) in keys]
         assert events_key(run_id) in shard  # a run and its events: one script, one shard
-    assert all(any(key.startswith("hx:run:") for key in keys) for keys in held), (
+    assert all(any(run_id_of(key) for key in keys) for keys in held), (
         "30 runs left a shard without one"
     )
     (queue,) = [keys for keys in held if STREAM in keys]

@@ -125,11 +125,23 @@ async def pubsub_node(redis: RedisClient) -> Redis:
     return Redis(connection_pool=pool)
 
 
-_NODE_KWARGS = (
-    *("host", "port", "username", "password", "credential_provider", "client_name"),
-    *("socket_timeout", "socket_connect_timeout", "health_check_interval"),
-    *("ssl_ca_certs", "ssl_certfile", "ssl_keyfile", "ssl_cert_reqs", "ssl_check_hostname"),
-)
+_NODE_KWARGS = {
+    "host",
+    "port",
+    "username",
+    "password",
+    "credential_provider",
+    "client_name",
+    "socket_timeout",
+    "socket_connect_timeout",
+    "health_check_interval",
+    "ssl_ca_certs",
+    "ssl_certfile",
+    "ssl_keyfile",
+    "ssl_cert_reqs",
+    "ssl_check_hostname",
+}
+"""What a cluster node's connections were made with that a plain client takes too."""
 
 
 LUA_NOW_MS = """

@@ -62,6 +62,15 @@ def run_key(run_id: str) -> str:
     return f"hx:run:{{{run_id}}}"
 
 
+def run_id_of(key: str) -> str | None:
+    """The run whose record `key` is (`run_key`'s inverse); None for any other key."""
+    match = _RUN_KEY.fullmatch(key)
+    return match[1] if match else None
+
+
+_RUN_KEY = re.compile(r"hx:run:\{(.+)\}")
+
+
 def events_key(run_id: str) -> str:
     return f"hx:run:{{{run_id}}}:events"
 
@@ -81,7 +90,7 @@ BUCKET_MS = 10_000
 DRAIN_WINDOW_MS = 60_000
 
 # KEYS: run, events. ARGV[a…]: status, result, event data, ttl, events cap. Ends the run;
-# its stream entry is acked after, on the queue's shard (`RunStore._ended`).
+# its stream entry is acked after, on the queue's shard (`RunStore.drop`).
 _FINISH = (
     LUA_NOW_MS
     + f"local LIVE = '{LIVE}'\n"
@@ -465,7 +474,7 @@ class RunStore:
         )
         outcome: Cancelled = answer[0].decode()
         if outcome == "cancelled":
-            await self._ended(_text(answer[1]), int(answer[2]))
+            await self.drop(_text(answer[1]), ended_ms=int(answer[2]))
         return outcome
 
     async def finished(self, run_ids: Sequence[str]) -> set[str]:
@@ -651,25 +660,20 @@ class RunStore:
         )
         if int(done[0]) != 1:
             return False
-        await self._ended(entry, int(done[1]))
+        await self.drop(entry, ended_ms=int(done[1]))
         return True
 
-    async def drop(self, entry: str) -> None:
-        async with self.redis.pipeline(transaction=True) as pipe:
-            pipe.xack(STREAM, GROUP, entry)
-            pipe.xdel(STREAM, entry)
-            await pipe.execute()
-
-    async def _ended(self, entry: str, now_ms: int) -> None:
-        """A run ended at `now_ms`: its entry acked and deleted (none yet: cancelled as it
-        was queued, and dropped when read), and counted in the drain rate."""
-        done = f"{FINISHED}{now_ms // BUCKET_MS}"
+    async def drop(self, entry: str, *, ended_ms: int | None = None) -> None:
+        """Ack and delete `entry` (none: a run cancelled as it was queued, its entry
+        dropped when read); `ended_ms`: its run ended then, counted in the drain rate."""
         async with self.redis.pipeline(transaction=True) as pipe:
             if entry:
                 pipe.xack(STREAM, GROUP, entry)
                 pipe.xdel(STREAM, entry)
-            pipe.incr(done)
-            pipe.pexpire(done, DRAIN_WINDOW_MS + 2 * BUCKET_MS)
+            if ended_ms is not None:
+                done = f"{FINISHED}{ended_ms // BUCKET_MS}"
+                pipe.incr(done)
+                pipe.pexpire(done, DRAIN_WINDOW_MS + 2 * BUCKET_MS)
             await pipe.execute()
 
     async def hand_back(self, worker: str, entry: str, *, idle_ms: int) -> None:
