@@ -6,6 +6,7 @@ that follows it sees every event exactly once, in order.
 `read_runs` gathers the store's side; `check` is pure (the unit tests feed it histories
 with each kind of fault in them) and returns a `Report` whose `table()` is printed."""
 
+import json
 import re
 import statistics
 from collections import Counter, defaultdict
@@ -24,6 +25,9 @@ class StoredRun:
     info: RunInfo
     events: list[tuple[str, str]]
     """The run's event stream in Redis: (id, type), in order."""
+    starts: list[str] = field(default_factory=list)
+    """Each `run.started`: when (since the run was created), on which worker, from which
+    turn: the story of a run that was taken over."""
 
     @property
     def tag(self) -> str | None:
@@ -43,8 +47,20 @@ async def read_runs(redis: RedisClient) -> list[StoredRun]:
     for run_id in await run_ids(redis):
         entries: list[tuple[bytes, dict[bytes, bytes]]] = await redis.xrange(events_key(run_id))  # type: ignore[assignment]
         events = [(entry.decode(), fields.get(b"type", b"").decode()) for entry, fields in entries]
-        runs.append(StoredRun(await store.info(run_id), events))
+        info = await store.info(run_id)
+        starts = [
+            _start(entry.decode(), fields.get(b"data", b"{}"), info.created_at)
+            for entry, fields in entries
+            if fields.get(b"type") == b"run.started"
+        ]
+        runs.append(StoredRun(info, events, starts))
     return runs
+
+
+def _start(event_id: str, data: bytes, created_at: float) -> str:
+    at_s = int(event_id.partition("-")[0]) / 1000 - created_at
+    started = json.loads(data)
+    return f"+{at_s:.1f} s on {started.get('worker')} at turn {started.get('turn')}"
 
 
 @dataclass
@@ -235,23 +251,20 @@ def _check_run(report: Report, run: StoredRun, answered: list[Answered]) -> None
     result = info.result
     if info.status != "completed":
         report.failed[_reason(result.error)] += 1
-        report.problems.append(f"{name}: {info.status}: {result.error}")
+        report.problems.append(
+            f"{name} ({info.id}): {info.status}: {result.error}; started {'; '.join(run.starts)}"
+        )
     latency = report.latency_taken_over_ms if info.attempts > 1 else report.latency_clean_ms
     wall_s = (info.finished_at or info.created_at) - info.created_at  # by Redis's clock
     latency.append(wall_s * 1000)
     took = result.latency_ms
-    starts = [
-        f"+{int(event_id.partition('-')[0]) / 1000 - info.created_at:.1f}"
-        for event_id, kind in run.events
-        if kind == "run.started"
-    ]
     report.slowest.append(
         (
             wall_s,
             f"{name} ({info.id}): {wall_s:.1f} s, {info.attempts} attempts — "
             f"queued {took.queue_ms / 1000:.1f} s, policy {took.policy_ms / 1000:.1f} s, "
             f"tools {took.tools_ms / 1000:.1f} s, the rest {took.overhead_ms / 1000:.1f} s; "
-            f"started at {', '.join(starts)} s",
+            f"started {'; '.join(run.starts)}",
         )
     )
     turns = result.trajectory
