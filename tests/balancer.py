@@ -2,7 +2,8 @@
 compose's DNS puts one in a deployment: each connection goes to the next replica that
 accepts it, so a replica that is down is passed over; a replica killed mid-request resets
 the connections it held. `drop_next` closes connections unanswered, as a node going away
-does, for tests of a client's retries."""
+does, for tests of a client's retries; `cut` resets every connection and refuses new ones
+until `mend`, as a network partition between a client and its server does."""
 
 import asyncio
 import contextlib
@@ -21,6 +22,9 @@ class Balancer:
         self._backends = backends
         self._turn = itertools.cycle(range(len(backends)))
         self._drop = 0
+        self._cut = False
+        self._open_writers: set[asyncio.StreamWriter] = set()
+        self._loop: asyncio.AbstractEventLoop | None = None
         self.connections = 0
 
     @property
@@ -29,6 +33,19 @@ class Balancer:
 
     def drop_next(self, count: int) -> None:
         self._drop += count
+
+    def cut(self) -> None:
+        """Reset every open connection and refuse new ones, until `mend`."""
+        self._cut = True
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._reset_open)
+
+    def mend(self) -> None:
+        self._cut = False
+
+    def _reset_open(self) -> None:
+        for writer in self._open_writers:
+            writer.transport.abort()
 
     async def _open(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter] | None:
         for _ in self._backends:
@@ -39,16 +56,20 @@ class Balancer:
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.connections += 1
-        upstream = None if self._take_drop() else await self._open()
-        if upstream is None:
+        upstream = None if self._cut or self._take_drop() else await self._open()
+        if upstream is None or self._cut:  # cut while connecting, too
             writer.transport.abort()  # a reset, as from a replica gone
+            if upstream is not None:
+                upstream[1].transport.abort()
             return
         up_reader, up_writer = upstream
+        self._open_writers.add(writer)
         try:
             await asyncio.gather(_pipe(reader, up_writer), _pipe(up_reader, writer))
         except asyncio.CancelledError:  # the balancer stops: its connections end with it
             writer.transport.abort()
         finally:
+            self._open_writers.discard(writer)
             writer.close()
             up_writer.close()
 
@@ -61,7 +82,7 @@ class Balancer:
     @contextlib.contextmanager
     def running(self) -> Iterator["Balancer"]:
         """Serve from a thread of its own (its own event loop) until the block ends."""
-        loop = asyncio.new_event_loop()
+        loop = self._loop = asyncio.new_event_loop()
         started = threading.Event()
         stop = asyncio.Event()
 

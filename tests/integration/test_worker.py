@@ -12,6 +12,7 @@ import subprocess
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import pytest
@@ -36,6 +37,7 @@ from hypereyes_orchestrator.events import (
 )
 from hypereyes_orchestrator.export import export_run
 from hypereyes_orchestrator.store import STREAM, RunStore, events_key, run_key
+from tests.balancer import Balancer
 from tests.procs import Processes, start_policy_sim, start_worker
 from tests.waits import eventually
 
@@ -406,6 +408,56 @@ async def refunded(worker_url: str) -> bool:
     return "hypereyes_runs_refunded_total 1.0" in httpx.get(f"{worker_url}/metrics").text
 
 
+async def test_a_worker_cut_off_from_redis_mid_turn_takes_back_the_strike_of_its_take_over(
+    client: OrchestratorClient,
+    redis_async: Redis,
+    redis_url: str,
+    workers: WorkerFactory,
+    processes: Processes,
+    tmp_path: Path,
+) -> None:
+    """Partitioned from Redis while its run waits on the policy, a worker can't write the
+    turn that comes back: the run stops there, pending, and the worker lets it go. Another
+    worker takes it over (a strike) and resumes it. The cut-off worker, reconnected, finds
+    it taken and refunds the strike: it was alive, as a woken paused worker is, and the
+    run was a bystander."""
+    script = {"Q?": TURNS[1:]}
+    sim = script_sim(processes, 3000, script, tmp_path)
+    # The turn resumed takes long: the refund comes before it ends (which clears strikes).
+    slow_sim = script_sim(processes, 8000, script, tmp_path)
+    partition = Balancer([urlsplit(redis_url).port or 6379])
+    with partition.running():
+        _, cut_off_url = workers(sim, REDIS_URL=f"redis://127.0.0.1:{partition.port}")
+        run_id = await client.submit("Q?", [])
+        await turn_started(client, run_id, 0)
+        cut_off = await owner(redis_async, run_id)
+        partition.cut()
+        try:
+            workers(slow_sim)
+            await eventually(
+                functools.partial(owned_by_other, redis_async, run_id, cut_off),
+                timeout_s=30,
+                what="the run taken over",
+            )
+            await eventually(
+                functools.partial(running_none, cut_off_url),
+                timeout_s=30,
+                what="the cut-off worker letting its run go",
+            )
+            taken_from = await redis_async.hget(run_key(run_id), "taken_from")
+            assert json.loads(taken_from or "[]") == [cut_off]
+        finally:
+            partition.mend()
+        await eventually(functools.partial(refunded, cut_off_url), timeout_s=30, what="the refund")
+        result = await client.wait(run_id)
+    assert result.status == "completed", result.error
+    assert [t.raw for t in result.trajectory] == TURNS[1:]
+
+
+async def running_none(worker_url: str) -> bool:
+    return "hypereyes_runs_active 0.0" in httpx.get(f"{worker_url}/metrics").text
+
+
 async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_beside_it_go_on(
     client: OrchestratorClient,
     redis_async: Redis,
@@ -615,6 +667,30 @@ async def test_strikes_fall_on_take_overs_and_failures_not_on_a_worker_resuming_
     assert await strikes() == 2 and await owner(redis_async, run_id) is None
     after = await store.start(run_id, "w2", entry)  # the failure was counted once, at the release
     assert after is not None and not after.taken_over and await strikes() == 2
+
+
+async def test_each_worker_a_run_was_taken_from_takes_back_its_own_strike_once(
+    redis_async: Redis,
+) -> None:
+    """Taken from w1 (paused), then from w2 before w1 woke: two strikes. Each worker that
+    turns out alive takes back the strike of its own take-over, in any order, once; a
+    worker the run was never taken from takes back nothing."""
+    store = RunStore(redis_async)
+    await store.ensure_group()
+    run_id = await OrchestratorClient(redis_async).submit(QUESTION, [image()])
+    entry = (await store.deliveries("w1", 1, block_ms=100))[0].entry
+    for worker in ("w1", "w2", "w3"):
+        assert await store.start(run_id, worker, entry) is not None
+
+    async def strikes() -> int:
+        return int(await redis_async.hget(run_key(run_id), "strikes") or 0)
+
+    assert await strikes() == 2
+    assert await store.refund(run_id, "w1") and await strikes() == 1
+    assert not await store.refund(run_id, "w1") and not await store.refund(run_id, "w3")
+    assert await store.refund(run_id, "w2") and await strikes() == 0
+    await redis_async.hset(run_key(run_id), mapping={"taken_from": "w9", "strikes": 1})
+    assert await store.refund(run_id, "w9") and await strikes() == 0  # the older layout
 
 
 async def test_a_run_has_one_entry_and_a_submit_left_half_done_is_queued_by_its_retry(

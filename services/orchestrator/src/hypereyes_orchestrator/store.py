@@ -8,7 +8,8 @@
   `state` (the checkpoint; at the end, the final state, which the SFT export rebuilds the
   conversation from), `turns`, `result`, `cancel`, Redis-clock times `created_ms`,
   `started_ms`, `finished_ms`; and `strikes` (take-overs since the run last finished a
-  turn) with `taken_from` (the worker of the last one, which may refund it).
+  turn) with `taken_from` (a JSON list of the workers they were taken from, each of which
+  may refund its own).
 - `hx:run:{id}:events`: the run's events (`type`, `data`), capped, expiring with the run.
   The script that appends one also publishes it on the channel `hx:run:{id}:live`
   (`{entry id} {data}`), so that followers get it at once (`follow`); the stream is the
@@ -135,6 +136,18 @@ redis.call('HSET', KEYS[1], 'entry', ARGV[1])
 return 1
 """
 
+# The workers a run's strikes were taken from, a JSON list in `taken_from` (a name alone
+# before: read as a list of one).
+_TAKEN_FROM = """
+local function taken_from(key)
+  local raw = redis.call('HGET', key, 'taken_from')
+  if not raw then return {} end
+  local ok, list = pcall(cjson.decode, raw)
+  if ok and type(list) == 'table' then return list end
+  return {raw}
+end
+"""
+
 # KEYS: run. ARGV: worker, ttl, entry. A run still owned by another worker is taken over
 # (its owner stopped renewing it): a strike, until the run next finishes a turn. Its own
 # owner starting it again (it left it when Redis failed) takes nothing over. An entry
@@ -143,6 +156,7 @@ return 1
 # created_ms, cancel, strikes, taken over (1 | 0)}
 START = (
     LUA_NOW_MS
+    + _TAKEN_FROM
     + """
 local status = redis.call('HGET', KEYS[1], 'status')
 if not status then return {'missing'} end
@@ -154,7 +168,9 @@ local owner = redis.call('HGET', KEYS[1], 'owner')
 local taken = 0
 if status == 'running' and owner and owner ~= ARGV[1] then
   redis.call('HINCRBY', KEYS[1], 'strikes', 1)
-  redis.call('HSET', KEYS[1], 'taken_from', owner)
+  local from = taken_from(KEYS[1])
+  table.insert(from, owner)
+  redis.call('HSET', KEYS[1], 'taken_from', cjson.encode(from))
   taken = 1
 end
 redis.call('HSET', KEYS[1], 'owner', ARGV[1], 'status', 'running')
@@ -167,16 +183,26 @@ return {'run', attempts, now, f[1], f[2] or '', f[3], f[4] or '', f[5] or '0', t
 )
 
 # KEYS: run. ARGV: worker. A worker that finds a run taken from it was alive (paused, or
-# too slow to renew): the take-over was not the run's doing, and its strike is undone,
-# once. → 1 | 0 (not taken from it last, or refunded already)
-REFUND = """
-if redis.call('HGET', KEYS[1], 'taken_from') ~= ARGV[1] then return 0 end
-if tonumber(redis.call('HGET', KEYS[1], 'strikes') or '0') > 0 then
-  redis.call('HINCRBY', KEYS[1], 'strikes', -1)
+# too slow to renew, or cut off from Redis): the take-over was not the run's doing, and
+# its strike is undone, once, whoever holds the run now (it may have been taken over
+# again since). → 1 | 0 (not taken from it since the run's last turn, or refunded already)
+REFUND = (
+    _TAKEN_FROM
+    + """
+local from = taken_from(KEYS[1])
+for i, worker in ipairs(from) do
+  if worker == ARGV[1] then
+    table.remove(from, i)
+    redis.call('HSET', KEYS[1], 'taken_from', cjson.encode(from))
+    if tonumber(redis.call('HGET', KEYS[1], 'strikes') or '0') > 0 then
+      redis.call('HINCRBY', KEYS[1], 'strikes', -1)
+    end
+    return 1
+  end
 end
-redis.call('HDEL', KEYS[1], 'taken_from')
-return 1
+return 0
 """
+)
 
 # KEYS: run. ARGV: worker, state, turns, ttl. → -1 (not ours), 0, 1 (cancel requested)
 CHECKPOINT = """
@@ -210,7 +236,6 @@ if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return 0 end
 redis.call('HDEL', KEYS[1], 'owner')
 if ARGV[2] == '1' then
   redis.call('HINCRBY', KEYS[1], 'strikes', 1)
-  redis.call('HDEL', KEYS[1], 'taken_from')
 else
   redis.call('HINCRBY', KEYS[1], 'attempts', -1)
 end

@@ -77,6 +77,9 @@ class Worker:
         self._changed = asyncio.Condition()
         """Notified as a run ends or starts to wait to run alone: the waiting look again."""
         self._running_alone: _Active | None = None
+        self._left: dict[str, str] = {}
+        """Runs stopped here when Redis failed under them (run id → entry): handed back, or
+        their take-over refunded, once Redis answers again."""
         self._stopping = asyncio.Event()
         self._last_tick = 0.0
         self._cursor = "0-0"
@@ -160,9 +163,12 @@ class Worker:
         except RunAbandoned as exc:
             if active.lost:
                 await self._abandon(active)
+            else:  # Redis failed under it
+                self._left[active.run_id] = active.entry
             log.warning("run %s stopped here, left for another attempt: %s", active.run_id, exc)
-        except RedisError as exc:  # the run stays pending: it is reclaimed and resumed
-            log.warning("run %s: Redis failed (%s); left for reclaim", active.run_id, exc)
+        except RedisError as exc:
+            self._left[active.run_id] = active.entry
+            log.warning("run %s: Redis failed (%s); left for another attempt", active.run_id, exc)
         except Exception:  # a bug: handed back at once, a strike (ORCH_MAX_ATTEMPTS) on the run
             log.exception(
                 "run %s failed in its worker task; left for another attempt", active.run_id
@@ -230,15 +236,16 @@ class Worker:
         hooks = _Hooks(
             functools.partial(self._emit, active), functools.partial(self._checkpoint, active)
         )
-        # Checked first, so that a run that crashes its worker whatever it holds still ends.
-        error = self._given_up(started)
-        if error is not None:
-            await self._fail(active, hooks, error)
-            return
         try:
             request, state = started.read()
         except ValidationError:
             await self._fail(active, hooks, "the run's request or checkpoint can't be read")
+            return
+        # Before anything of the run is run again (its images, its turn): a run that crashes
+        # its worker whatever it holds still ends, with what it did up to its checkpoint.
+        error = self._given_up(started)
+        if error is not None:
+            await self._fail(active, hooks, error, state)
             return
         await self._begin(active, hooks, started, state)
         images = [await self._images.get(sha) for sha in request.images]
@@ -272,11 +279,18 @@ class Worker:
             "stopped, or failed in its task for it, before the turn it was on was done)"
         )
 
-    async def _fail(self, active: _Active, hooks: "_Hooks", error: str) -> None:
-        """End a run that can't be run at all (no usable state), saying why."""
+    async def _fail(
+        self, active: _Active, hooks: "_Hooks", error: str, state: RunState | None = None
+    ) -> None:
+        """End a run that is not run again, saying why: with its turns up to its checkpoint
+        (`state`), or none when it has no usable state."""
         await hooks.event(events.RunError(status="failed", message=error))
-        metrics.RUNS.labels("failed").inc()
-        await self._finish(active, None, RunResult.empty("failed", error))
+        if state is None:
+            metrics.RUNS.labels("failed").inc()
+            result = RunResult.empty("failed", error)
+        else:
+            result = result_of(state, "failed", error=error)
+        await self._finish(active, state, result)
 
     async def _finish(self, active: _Active, state: RunState | None, result: RunResult) -> None:
         active.ending = True
@@ -326,6 +340,7 @@ class Worker:
     async def _tend(self) -> None:
         while True:
             try:
+                await self._hand_back_left()
                 await self._renew()
                 await self._reclaim()
                 await self._publish()
@@ -340,6 +355,19 @@ class Worker:
             except Exception:  # a bug must not stop renewals for good
                 log.exception("tending runs failed; retrying")
             await asyncio.sleep(self._settings.ORCH_HEARTBEAT_S)
+
+    async def _hand_back_left(self) -> None:
+        """Runs left when Redis failed: this worker was alive, so no strike stands against
+        them. One still its own is handed back (resumed at once, here or elsewhere); one
+        taken over meanwhile has that take-over refunded."""
+        for run_id, entry in list(self._left.items()):
+            if run_id not in self._active:  # not resumed here since
+                released = await self._store.release(
+                    run_id, self.name, entry, idle_ms=self._idle_ms + 1
+                )
+                if not released and await self._store.refund(run_id, self.name):
+                    metrics.REFUNDED.inc()
+            del self._left[run_id]
 
     async def _renew(self) -> None:
         waiting = [a for a in self._active.values() if a.alone and not a.started]
