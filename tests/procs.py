@@ -10,12 +10,15 @@ from hypereyes_cli.supervisor import Process, free_port
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def start_fake_serpapi(port: int | None = None, latency_ms: float = 0) -> tuple[Process, str]:
+def start_fake_serpapi(
+    port: int | None = None, latency_ms: float = 0, log_dir: Path | None = None
+) -> tuple[Process, str]:
     port = port or free_port()
     proc = Process(
         "fake-serpapi",
         [sys.executable, str(ROOT / "tests/fakes/serpapi.py"), "--port", str(port)],
         cwd=ROOT,
+        log_dir=log_dir,
     )
     url = f"http://127.0.0.1:{port}"
     proc.wait_healthy(f"{url}/healthz")
@@ -35,34 +38,49 @@ def start_fake_judge() -> tuple[Process, str]:
 
 
 def start_service(
-    name: str, module: str, ready: str, env: dict[str, str], port: int | None = None
+    name: str,
+    module: str,
+    ready: str,
+    env: dict[str, str],
+    port: int | None = None,
+    log_dir: Path | None = None,
 ) -> tuple[Process, str]:
-    """`python -m module --port P` as a child process, once `ready` answers 200."""
+    """`python -m module --port P` as a child process, once `ready` answers 200; its log
+    in `log_dir` (default: the system's temporary folder)."""
     port = port or free_port()
-    proc = Process(name, [sys.executable, "-m", module, "--port", str(port)], env=env, cwd=ROOT)
+    argv = [sys.executable, "-m", module, "--port", str(port)]
+    proc = Process(name, argv, env=env, cwd=ROOT, log_dir=log_dir)
     url = f"http://127.0.0.1:{port}"
     proc.wait_healthy(f"{url}{ready}")
     return proc, url
 
 
-def start_search_adapter(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
+def start_search_adapter(
+    env: dict[str, str], port: int | None = None, log_dir: Path | None = None
+) -> tuple[Process, str]:
     port = port or free_port()
     env = {"PUBLIC_BASE_URL": f"http://127.0.0.1:{port}", **env}
-    return start_service("search-adapter", "hypereyes_search", "/readyz", env, port)
+    return start_service("search-adapter", "hypereyes_search", "/readyz", env, port, log_dir)
 
 
-def start_policy_sim(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
-    return start_service("policy-sim", "hypereyes_policy_sim", "/health", env, port)
+def start_policy_sim(
+    env: dict[str, str], port: int | None = None, log_dir: Path | None = None
+) -> tuple[Process, str]:
+    return start_service("policy-sim", "hypereyes_policy_sim", "/health", env, port, log_dir)
 
 
-def start_worker(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
+def start_worker(
+    env: dict[str, str], port: int | None = None, log_dir: Path | None = None
+) -> tuple[Process, str]:
     """An orchestrator worker; `env` needs REDIS_URL, POLICY_URL and SEARCH_URL."""
-    return start_service("orchestrator", "hypereyes_orchestrator", "/readyz", env, port)
+    return start_service("orchestrator", "hypereyes_orchestrator", "/readyz", env, port, log_dir)
 
 
-def start_gateway(env: dict[str, str], port: int | None = None) -> tuple[Process, str]:
+def start_gateway(
+    env: dict[str, str], port: int | None = None, log_dir: Path | None = None
+) -> tuple[Process, str]:
     """The gateway; `env` needs REDIS_URL and HYPEREYES_API_KEYS."""
-    return start_service("gateway", "hypereyes_gateway", "/healthz", env, port)
+    return start_service("gateway", "hypereyes_gateway", "/healthz", env, port, log_dir)
 
 
 class Processes:

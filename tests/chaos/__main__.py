@@ -91,6 +91,7 @@ async def campaign(seed: int, plan: Plan, *, cluster: bool) -> Report:
     print("  live workers' counters: " + ", ".join(f"{k} {v:g}" for k, v in counters.items()))
     for problem in report.problems[:40]:
         print(f"  - {problem}")
+    print(f"  every process's log: {folder / 'logs'}")
     print(f"seed {seed}: {'all goals met' if report.goals_met else 'GOALS MISSED'}", flush=True)
     return report
 

@@ -77,6 +77,13 @@ class ChaosStack:
         return self.folder / "policy-answered.jsonl"
 
     @property
+    def logs(self) -> Path:
+        """Every process's log, each replica's start its own file: kept for a post-mortem."""
+        path = self.folder / "logs"
+        path.mkdir(exist_ok=True)
+        return path
+
+    @property
     def gateway_urls(self) -> list[str]:
         return [f"http://127.0.0.1:{slot.port}" for slot in self.gateways]
 
@@ -106,7 +113,7 @@ class ChaosStack:
         }
         # A replacement worker is a new pod: a new name, a new port.
         slot.port = free_port()
-        slot.process, _ = await asyncio.to_thread(start_worker, env, slot.port)
+        slot.process, _ = await asyncio.to_thread(start_worker, env, slot.port, self.logs)
 
     async def start_adapter(self, slot: Slot) -> None:
         assert self.balancer is not None
@@ -124,7 +131,7 @@ class ChaosStack:
             # SerpAPI fetches the crops from the public address: the Service, any replica.
             "PUBLIC_BASE_URL": self.balancer.url,
         }
-        slot.process, _ = await asyncio.to_thread(start_search_adapter, env, slot.port)
+        slot.process, _ = await asyncio.to_thread(start_search_adapter, env, slot.port, self.logs)
 
     async def start_gateway(self, slot: Slot) -> None:
         slot.starts += 1
@@ -134,7 +141,7 @@ class ChaosStack:
             "GATEWAY_RATE_LIMIT_RPM": "100000",
             "GATEWAY_MAX_CONCURRENT_RUNS": "100000",
         }
-        slot.process, _ = await asyncio.to_thread(start_gateway, env, slot.port)
+        slot.process, _ = await asyncio.to_thread(start_gateway, env, slot.port, self.logs)
 
     async def start_redis(self) -> None:
         await asyncio.to_thread(self.redis.start)
@@ -174,7 +181,7 @@ async def chaos_stack(folder: Path, seed: int, *, cluster: bool) -> AsyncIterato
     stack = ChaosStack(folder, redis)
     try:
         await stack.start_redis()
-        fake, stack.fake_serpapi = await asyncio.to_thread(start_fake_serpapi)
+        fake, stack.fake_serpapi = await asyncio.to_thread(start_fake_serpapi, None, 0, stack.logs)
         stack._others.append(fake)
         async with httpx.AsyncClient() as client:
             response = await client.post(
@@ -188,7 +195,7 @@ async def chaos_stack(folder: Path, seed: int, *, cluster: bool) -> AsyncIterato
             "SIM_JITTER": "0.5",
             "SIM_SEED": str(seed),
         }
-        sim, stack.policy = await asyncio.to_thread(start_policy_sim, sim_env)
+        sim, stack.policy = await asyncio.to_thread(start_policy_sim, sim_env, None, stack.logs)
         stack._others.append(sim)
         stack.adapters = [Slot(f"adapter-{i + 1}", free_port()) for i in range(ADAPTERS)]
         stack.balancer = Balancer([slot.port for slot in stack.adapters])

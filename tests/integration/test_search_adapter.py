@@ -72,10 +72,14 @@ async def test_inflight_cap_holds_across_replicas_under_1000_concurrent_entries(
 
 
 async def test_the_client_sends_a_batch_again_when_its_connection_is_reset(
-    start_adapter: AdapterFactory, serpapi_env: dict[str, str], fake_serpapi: str
+    start_adapter: AdapterFactory,
+    serpapi_env: dict[str, str],
+    fake_serpapi: str,
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     """Behind a balancer (a Service), as when a replica restarts: two connections closed
-    unanswered, then the third reaches the adapter; a batch is answered once."""
+    unanswered, then the third reaches the adapter; a batch is answered once, and each
+    try again is logged."""
     proc, url = start_adapter(**serpapi_env)
     balancer = Balancer([int(url.rpartition(":")[2])])
     with balancer.running():
@@ -85,6 +89,9 @@ async def test_the_client_sends_a_batch_again_when_its_connection_is_reset(
         assert response.results[0].error is None and response.results[0].items
         assert balancer.connections == 3
         assert fake_stats(fake_serpapi)["requests"] == 1
+        retries = [r.getMessage() for r in caplog.records if "trying the batch again" in r.msg]
+        tries = [f"attempt {n} of {CONNECTION_ATTEMPTS})" for n in (2, 3)]
+        assert [m.rpartition("(")[2] for m in retries] == tries
 
         proc.stop()  # none answers: the client gives up, and says why
         async with SearchClient(balancer.url) as client:

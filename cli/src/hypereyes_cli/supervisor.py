@@ -94,9 +94,13 @@ class Process:
         *,
         env: dict[str, str] | None = None,
         cwd: Path | None = None,
+        log_dir: Path | None = None,
     ) -> None:
+        """Its output goes to a log file of its own, in `log_dir` (default: the system's
+        temporary folder)."""
         self.name = name
-        fd, path = tempfile.mkstemp(prefix=f"hx-{name.replace(' ', '-')}-", suffix=".log")
+        prefix = f"hx-{name.replace(' ', '-')}-"
+        fd, path = tempfile.mkstemp(prefix=prefix, suffix=".log", dir=log_dir)
         os.close(fd)
         self.log_path = Path(path)
         self._log = self.log_path.open("wb")

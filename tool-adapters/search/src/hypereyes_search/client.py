@@ -8,6 +8,7 @@ async with SearchClient("http://127.0.0.1:8090") as search:
 
 import base64
 import json
+import logging
 from collections.abc import Sequence
 from types import TracebackType
 from typing import Self
@@ -17,6 +18,7 @@ from opentelemetry import propagate
 from pydantic import ValidationError
 from tenacity import (
     AsyncRetrying,
+    RetryCallState,
     retry_if_exception_type,
     stop_after_attempt,
     wait_random_exponential,
@@ -33,6 +35,8 @@ from hypereyes_search.api import (
     SearchResponse,
     TextEntry,
 )
+
+log = logging.getLogger(__name__)
 
 
 class SearchClientError(Exception):
@@ -87,6 +91,7 @@ class SearchClient:
             stop=stop_after_attempt(CONNECTION_ATTEMPTS),
             wait=wait_random_exponential(multiplier=RETRY_BACKOFF_S, max=2),
             retry=retry_if_exception_type(aiohttp.ClientConnectionError),
+            before_sleep=_log_retry,
             reraise=True,
         )
         try:
@@ -119,6 +124,20 @@ class SearchClient:
         tb: TracebackType | None,
     ) -> None:
         await self.aclose()
+
+
+def _log_retry(state: RetryCallState) -> None:
+    """A batch tried again is told, with how long it had been going: a round that takes
+    minutes shows where its time went."""
+    error = state.outcome.exception() if state.outcome else None
+    log.warning(
+        "search adapter connection failed after %.1f s (%r); trying the batch again "
+        "(attempt %d of %d)",
+        state.seconds_since_start or 0.0,
+        error,
+        state.attempt_number + 1,
+        CONNECTION_ATTEMPTS,
+    )
 
 
 def _error(status: int, content: bytes) -> SearchClientError:
