@@ -511,9 +511,15 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
     assert len(killed) == 3  # it took down three workers, then no more
     assert [r.status for r in others] == ["completed"] * 2, [r.error for r in others]
     assert all(r.answer == "A telescope." for r in others)
-    for run_id in innocents:  # each died beside it twice, with no turn done, then went on
+    for run_id, result in zip(innocents, others, strict=True):
+        # Each died beside it twice, with no turn done, then went on; its time queued
+        # ended when a worker first started it (not at the take-overs).
         started = [e.data for e in await collect(client, run_id) if isinstance(e.data, RunStarted)]
         assert [(s.attempt, s.turn) for s in started] == [(1, 0), (2, 0), (3, 0)]
+        info = await client.get(run_id)
+        assert info.started_at is not None
+        queued_ms = round((info.started_at - info.created_at) * 1000, 3)
+        assert result.latency_ms.queue_ms == pytest.approx(queued_ms, abs=0.01)
 
 
 async def test_runs_ride_out_redis_killed_and_restarted_on_its_append_only_file(

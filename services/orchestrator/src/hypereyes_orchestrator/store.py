@@ -153,7 +153,7 @@ end
 # owner starting it again (it left it when Redis failed) takes nothing over. An entry
 # other than the run's own (queued twice) starts nothing.
 # → {'missing'} | {'done'} | {'stale'} | {'run', attempts, now, request, state,
-# created_ms, cancel, strikes, taken over (1 | 0)}
+# created_ms, cancel, strikes, taken over (1 | 0), started_ms (its first start)}
 START = (
     LUA_NOW_MS
     + _TAKEN_FROM
@@ -177,8 +177,9 @@ redis.call('HSET', KEYS[1], 'owner', ARGV[1], 'status', 'running')
 redis.call('HSETNX', KEYS[1], 'started_ms', now)
 local attempts = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
 redis.call('EXPIRE', KEYS[1], ARGV[2])
-local f = redis.call('HMGET', KEYS[1], 'request', 'state', 'created_ms', 'cancel', 'strikes')
-return {'run', attempts, now, f[1], f[2] or '', f[3], f[4] or '', f[5] or '0', taken}
+local f = redis.call('HMGET', KEYS[1], 'request', 'state', 'created_ms', 'cancel', 'strikes',
+                     'started_ms')
+return {'run', attempts, now, f[1], f[2] or '', f[3], f[4] or '', f[5] or '0', taken, f[6]}
 """
 )
 
@@ -358,6 +359,8 @@ class Started:
     attempts: int
     now_ms: int
     created_ms: int
+    first_started_ms: int
+    """When a worker first started it: its time queued ended then, whatever came after."""
     cancel_requested: bool
     request_json: bytes
     checkpoint_json: bytes | None
@@ -596,6 +599,7 @@ class RunStore:
             request_json=reply[3],
             checkpoint_json=reply[4] or None,
             created_ms=int(reply[5]),
+            first_started_ms=int(reply[9]),
             cancel_requested=bool(reply[6]),
             strikes=int(reply[7]),
             taken_over=bool(reply[8]),

@@ -114,6 +114,7 @@ class Worker:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._tending
         with contextlib.suppress(RedisError):
+            await self._hand_back_left()
             await self._store.leave(self.name)
 
     def _taking(self) -> int:
@@ -261,9 +262,10 @@ class Worker:
     async def _begin(
         self, active: _Active, hooks: "_Hooks", started: Started, state: RunState
     ) -> None:
-        if started.checkpoint_json is None:
-            state.queue_s = max(0.0, (started.now_ms - started.created_ms) / 1000)
-            metrics.QUEUE_WAIT.observe(state.queue_s)
+        if started.checkpoint_json is None:  # its first turn: once more if it was taken over
+            state.queue_s = max(0.0, (started.first_started_ms - started.created_ms) / 1000)
+            if started.first_started_ms == started.now_ms:
+                metrics.QUEUE_WAIT.observe(state.queue_s)
         if started.cancel_requested:
             active.cancel.set()
         turn = len(state.trajectory)
