@@ -449,6 +449,7 @@ async def test_a_worker_cut_off_from_redis_mid_turn_takes_back_the_strike_of_its
         finally:
             partition.mend()
         await eventually(functools.partial(refunded, cut_off_url), timeout_s=30, what="the refund")
+        assert int(await redis_async.hget(run_key(run_id), "strikes") or 0) == 0
         result = await client.wait(run_id)
     assert result.status == "completed", result.error
     assert [t.raw for t in result.trajectory] == TURNS[1:]
@@ -669,7 +670,7 @@ async def test_strikes_fall_on_take_overs_and_failures_not_on_a_worker_resuming_
     taken = await store.start(run_id, "w2", entry)
     assert taken is not None and taken.taken_over and await strikes() == 1
 
-    assert await store.release(run_id, "w2", entry, idle_ms=10_000, failed=True)
+    assert await store.release(run_id, "w2", entry, idle_ms=10_000, why="failed")
     assert await strikes() == 2 and await owner(redis_async, run_id) is None
     after = await store.start(run_id, "w2", entry)  # the failure was counted once, at the release
     assert after is not None and not after.taken_over and await strikes() == 2
@@ -695,6 +696,12 @@ async def test_each_worker_a_run_was_taken_from_takes_back_its_own_strike_once(
     assert await store.refund(run_id, "w1") and await strikes() == 1
     assert not await store.refund(run_id, "w1") and not await store.refund(run_id, "w3")
     assert await store.refund(run_id, "w2") and await strikes() == 0
+    assert await redis_async.hget(run_key(run_id), "taken_from") is None
+    for worker in ("w4", "w5"):  # taken over twice more: refunded the other way round
+        assert await store.start(run_id, worker, entry) is not None
+    assert await strikes() == 2
+    assert await store.refund(run_id, "w4") and await store.refund(run_id, "w3")
+    assert await strikes() == 0
     await redis_async.hset(run_key(run_id), mapping={"taken_from": "w9", "strikes": 1})
     assert await store.refund(run_id, "w9") and await strikes() == 0  # the older layout
 

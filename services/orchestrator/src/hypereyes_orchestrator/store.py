@@ -194,7 +194,11 @@ local from = taken_from(KEYS[1])
 for i, worker in ipairs(from) do
   if worker == ARGV[1] then
     table.remove(from, i)
-    redis.call('HSET', KEYS[1], 'taken_from', cjson.encode(from))
+    if #from == 0 then
+      redis.call('HDEL', KEYS[1], 'taken_from')
+    else
+      redis.call('HSET', KEYS[1], 'taken_from', cjson.encode(from))
+    end
     if tonumber(redis.call('HGET', KEYS[1], 'strikes') or '0') > 0 then
       redis.call('HINCRBY', KEYS[1], 'strikes', -1)
     end
@@ -228,16 +232,17 @@ return event
 """
 )
 
-# KEYS: run. ARGV: worker, failed ('1' | ''). Hands a run back (its entry is then marked
-# idle, so the next reclaim takes it). A worker shutting down gives it up (not an
-# attempt); one whose task for it failed counts a strike against it now (whoever starts
-# it next, this worker too). → 1, or 0 (not ours)
+# KEYS: run. ARGV: worker, why. Hands a run back (its entry is then marked idle, so the
+# next reclaim takes it). A worker shutting down gives it up (not an attempt); one whose
+# task for it failed counts a strike against it now (whoever starts it next, this worker
+# too); one cut off from Redis under it did neither: an attempt, no strike. → 1, or 0
+# (not ours)
 RELEASE = """
 if redis.call('HGET', KEYS[1], 'owner') ~= ARGV[1] then return 0 end
 redis.call('HDEL', KEYS[1], 'owner')
-if ARGV[2] == '1' then
+if ARGV[2] == 'failed' then
   redis.call('HINCRBY', KEYS[1], 'strikes', 1)
-else
+elseif ARGV[2] == 'shutdown' then
   redis.call('HINCRBY', KEYS[1], 'attempts', -1)
 end
 return 1
@@ -340,6 +345,9 @@ over by another worker (stop at once)."""
 Cancelled = Literal["missing", "cancelled", "requested", "finished"]
 """A cancellation: no such run, ended while queued, flagged for its worker, or the run had
 already finished."""
+Release = Literal["shutdown", "failed", "cut_off"]
+"""Why a worker hands a run back: it is shutting down (not an attempt), its task for the
+run failed (a strike), or Redis failed under it (an attempt, no strike)."""
 
 
 @dataclass(frozen=True)
@@ -660,11 +668,12 @@ class RunStore:
         return claims
 
     async def release(
-        self, run_id: str, worker: str, entry: str, *, idle_ms: int, failed: bool = False
+        self, run_id: str, worker: str, entry: str, *, idle_ms: int, why: Release = "shutdown"
     ) -> bool:
         """Hand a run back, resumed elsewhere at once: given up by a worker shutting down,
-        or `failed` in its task (a strike against the run)."""
-        done = await self._release(keys=[run_key(run_id)], args=[worker, "1" if failed else ""])
+        `failed` in its task (a strike against the run), or left when Redis failed under
+        it (`cut_off`: no strike)."""
+        done = await self._release(keys=[run_key(run_id)], args=[worker, why])
         if int(done) != 1:
             return False
         await self.hand_back(worker, entry, idle_ms=idle_ms)

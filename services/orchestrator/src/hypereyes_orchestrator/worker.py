@@ -242,6 +242,7 @@ class Worker:
         except ValidationError:
             await self._fail(active, hooks, "the run's request or checkpoint can't be read")
             return
+        _count_queued(started, state)
         # Before anything of the run is run again (its images, its turn): a run that crashes
         # its worker whatever it holds still ends, with what it did up to its checkpoint.
         error = self._given_up(started)
@@ -262,10 +263,6 @@ class Worker:
     async def _begin(
         self, active: _Active, hooks: "_Hooks", started: Started, state: RunState
     ) -> None:
-        if started.checkpoint_json is None:  # its first turn: once more if it was taken over
-            state.queue_s = max(0.0, (started.first_started_ms - started.created_ms) / 1000)
-            if started.first_started_ms == started.now_ms:
-                metrics.QUEUE_WAIT.observe(state.queue_s)
         if started.cancel_requested:
             active.cancel.set()
         turn = len(state.trajectory)
@@ -335,18 +332,22 @@ class Worker:
             return
         with contextlib.suppress(RedisError):
             await self._store.release(
-                active.run_id, self.name, active.entry, idle_ms=self._idle_ms + 1, failed=failed
+                active.run_id,
+                self.name,
+                active.entry,
+                idle_ms=self._idle_ms + 1,
+                why="failed" if failed else "shutdown",
             )
             log.info("run %s handed back for another worker", active.run_id)
 
     async def _tend(self) -> None:
         while True:
             try:
-                await self._hand_back_left()
                 await self._renew()
                 await self._reclaim()
                 await self._publish()
                 self._last_tick = time.monotonic()
+                await self._hand_back_left()
             except ResponseError as exc:
                 if "NOGROUP" in str(exc):
                     await self._store.ensure_group()
@@ -361,15 +362,25 @@ class Worker:
     async def _hand_back_left(self) -> None:
         """Runs left when Redis failed: this worker was alive, so no strike stands against
         them. One still its own is handed back (resumed at once, here or elsewhere); one
-        taken over meanwhile has that take-over refunded."""
+        taken over meanwhile (by another worker, or by this one since) has that take-over
+        refunded. One whose shard still fails is tried at the next tick."""
         for run_id, entry in list(self._left.items()):
-            if run_id not in self._active:  # not resumed here since
-                released = await self._store.release(
-                    run_id, self.name, entry, idle_ms=self._idle_ms + 1
-                )
-                if not released and await self._store.refund(run_id, self.name):
-                    metrics.REFUNDED.inc()
+            try:
+                await self._settle_left(run_id, entry)
+            except RedisError as exc:
+                log.warning("handing back run %s failed (%s); retrying", run_id, exc)
+                continue
             del self._left[run_id]
+
+    async def _settle_left(self, run_id: str, entry: str) -> None:
+        if run_id not in self._active and await self._store.release(
+            run_id, self.name, entry, idle_ms=self._idle_ms + 1, why="cut_off"
+        ):
+            return
+        if await self._store.refund(run_id, self.name):
+            metrics.REFUNDED.inc()
+        if run_id not in self._active:  # not started again before it stopped: goes on at once
+            await self._store.hand_back(self.name, entry, idle_ms=self._idle_ms + 1)
 
     async def _renew(self) -> None:
         waiting = [a for a in self._active.values() if a.alone and not a.started]
@@ -414,6 +425,16 @@ class Worker:
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(timeout_s):  # not wait_for: it can swallow a cancel
                 await event.wait()
+
+
+def _count_queued(started: Started, state: RunState) -> None:
+    """A run's time queued: until a worker first started it, whatever came after (a start
+    from a checkpoint has it already)."""
+    if started.checkpoint_json is not None:
+        return
+    state.queue_s = max(0.0, (started.first_started_ms - started.created_ms) / 1000)
+    if started.first_started_ms == started.now_ms:  # this is that first start
+        metrics.QUEUE_WAIT.observe(state.queue_s)
 
 
 @dataclass
