@@ -24,7 +24,7 @@ from hypereyes_policy_sim import requestlog
 from tests.chaos.checker import Report, check, read_runs, run_ids
 from tests.chaos.driver import Driver, plan_asks
 from tests.chaos.faults import CI, FULL, Injector, Plan, schedule
-from tests.chaos.stack import ChaosStack, chaos_stack
+from tests.chaos.stack import SEARCH_CAP, ChaosStack, chaos_stack
 
 SETTLE_S = 90.0
 """After the last client: how long the runs still going may take to end."""
@@ -91,6 +91,11 @@ async def campaign(seed: int, plan: Plan, *, cluster: bool) -> Report:
     print("  live workers' counters: " + ", ".join(f"{k} {v:g}" for k, v in counters.items()))
     for problem in report.problems[:40]:
         print(f"  - {problem}")
+    if report.cap_peak > SEARCH_CAP:
+        print("  the searches in flight at the peak, by the fake SerpAPI:")
+        at_peak = stats["at_peak"]
+        for flight in at_peak if isinstance(at_peak, list) else []:
+            print(f"    {flight}")
     print(f"  every process's log: {folder / 'logs'}")
     print(f"seed {seed}: {'all goals met' if report.goals_met else 'GOALS MISSED'}", flush=True)
     return report

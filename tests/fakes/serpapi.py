@@ -131,6 +131,9 @@ class Stats:
     by_engine: Counter[str] = field(default_factory=Counter)
     inflight: int = 0
     peak_inflight: int = 0
+    at_peak: list[JSON] = field(default_factory=list)
+    """The searches in flight when the peak was last reached: engine, seconds since each
+    began, what it was doing, whether its caller had hung up (for a peak past a cap)."""
     queries: deque[str] = field(default_factory=lambda: deque(maxlen=HISTORY_LIMIT))
     failures: int = 0
     fetched_sha256: deque[str] = field(default_factory=lambda: deque(maxlen=HISTORY_LIMIT))
@@ -142,6 +145,7 @@ class Stats:
         self.queries.clear()
         self.fetched_sha256.clear()
         self.peak_inflight = self.inflight
+        self.at_peak = []
 
     def as_json(self) -> JSON:
         return {
@@ -149,6 +153,7 @@ class Stats:
             "by_engine": dict(self.by_engine),
             "inflight": self.inflight,
             "peak_inflight": self.peak_inflight,
+            "at_peak": self.at_peak,
             "queries": list(self.queries),
             "failures": self.failures,
             "fetched_sha256": list(self.fetched_sha256),
@@ -258,9 +263,22 @@ class _Flight:
             if flight._disconnected():
                 flight.end()
         self._cycle = getattr(request.receive, "__self__", None)
+        self.engine = request.query_params.get("engine") or "google"
+        self.began = time.monotonic()
+        self.doing = "answering"
         _Flight.open.add(self)
         STATS.inflight += 1
-        STATS.peak_inflight = max(STATS.peak_inflight, STATS.inflight)
+        if STATS.inflight >= STATS.peak_inflight:
+            STATS.peak_inflight = STATS.inflight
+            STATS.at_peak = [flight.describe() for flight in _Flight.open]
+
+    def describe(self) -> JSON:
+        return {
+            "engine": self.engine,
+            "age_s": round(time.monotonic() - self.began, 3),
+            "doing": self.doing,
+            "caller_gone": self._disconnected(),
+        }
 
     def _disconnected(self) -> bool:
         """The caller hung up, as far as the server has read (uvicorn's request cycle:
@@ -513,6 +531,7 @@ async def search(request: Request) -> JSONResponse:
             early = _injected_failure()
 
         delay_ms = _delay_ms(engine)
+        flight.doing = "waiting (latency)"
         if delay_ms > 0 and not await _wait_unless_gone(request, delay_ms / 1000, flight):
             return _error(499, "the client went away")  # nobody reads it
         if early is not None:
@@ -521,6 +540,7 @@ async def search(request: Request) -> JSONResponse:
         if engine == "google":
             return JSONResponse(_google(params, started))
         url_key = "google_lens_url" if engine == "google_lens" else "google_reverse_image_url"
+        flight.doing = "fetching the image"
         data = await _fetch_image(value)
         if data is None:
             return JSONResponse(_image_error(engine, params, started, url_key))
