@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import RunInfo
-from hypereyes_orchestrator.store import RunStore, events_key, run_id_of
+from hypereyes_orchestrator.store import SUBMIT_INTERRUPTED, RunStore, events_key, run_id_of
 from hypereyes_policy_sim.requestlog import Answered, digest
 from tests.chaos.driver import TAG, Attempt, Client
 from tests.chaos.stack import SEARCH_CAP
@@ -70,6 +70,9 @@ class Report:
     runs: int = 0
     orphaned: int = 0
     """Runs an attempt made whose client never heard their end (it tried again instead)."""
+    interrupted: int = 0
+    """Runs an interrupted submit left unqueued (no client was told of them), ended as
+    failed by a worker: not accepted, so not a failure."""
     statuses: Counter[str] = field(default_factory=Counter)
     failed: Counter[str] = field(default_factory=Counter)
     """Failed (or timed-out) runs by reason."""
@@ -122,7 +125,8 @@ class Report:
             ("asks (clients) / their attempts", f"{self.asks} / {self.attempts}"),
             (
                 "runs in the store",
-                f"{self.runs} ({self.orphaned} left by a client that tried again)",
+                f"{self.runs} ({self.orphaned} left by a client that tried again, "
+                f"{self.interrupted} of them never queued)",
             ),
             ("completed", str(self.statuses["completed"])),
             ("failed, by reason", _reasons(self.failed)),
@@ -182,9 +186,13 @@ def check(
     if cap_peak > SEARCH_CAP:
         report.problems.append(f"the fake SerpAPI had {cap_peak} searches in flight at once")
     for run in runs:
-        _check_run(report, run, log.get(run.tag or "", []))
-        if run.info.id not in heard:
+        told = run.info.id in heard
+        if not told:
             report.orphaned += 1
+        if not told and run.info.result and run.info.result.error == SUBMIT_INTERRUPTED:
+            report.interrupted += 1
+            continue
+        _check_run(report, run, log.get(run.tag or "", []))
     return report
 
 

@@ -36,7 +36,14 @@ from hypereyes_orchestrator.events import (
     TurnStarted,
 )
 from hypereyes_orchestrator.export import export_run
-from hypereyes_orchestrator.store import STREAM, RunStore, events_key, run_key
+from hypereyes_orchestrator.store import (
+    STREAM,
+    SUBMIT_INTERRUPTED,
+    SUBMITTING,
+    RunStore,
+    events_key,
+    run_key,
+)
 from tests.balancer import Balancer
 from tests.procs import Processes, start_policy_sim, start_worker
 from tests.waits import eventually
@@ -704,6 +711,30 @@ async def test_each_worker_a_run_was_taken_from_takes_back_its_own_strike_once(
     assert await strikes() == 0
     await redis_async.hset(run_key(run_id), mapping={"taken_from": "w9", "strikes": 1})
     assert await store.refund(run_id, "w9") and await strikes() == 0  # the older layout
+
+
+async def test_a_run_an_interrupted_submit_left_unqueued_is_ended_saying_why(
+    redis_async: Redis,
+) -> None:
+    """A submit stopped between creating its run and queueing its entry (its submitter
+    killed, Redis lost) leaves a run queued that no entry will start, which would hold its
+    key's run slot for a day. Once it is old enough, a worker's settle ends it failed,
+    saying why; a whole submit leaves nothing to settle."""
+    store = RunStore(redis_async)
+    await store.ensure_group()
+    request = RunRequest(question=QUESTION, images=[])
+    assert await store.submit("whole", request, {})
+    assert await redis_async.zcard(SUBMITTING) == 0
+    await redis_async.zadd(SUBMITTING, {"half": 0})  # submit's first step, long ago
+    await store._submit(keys=[run_key("half")], args=[request.model_dump_json(), 60])
+    assert await store.settle_submits() == 1
+    info = await store.info("half")
+    assert info.status == "failed" and info.result is not None
+    assert info.result.error == SUBMIT_INTERRUPTED
+    finished = await collect(OrchestratorClient(redis_async), "half")
+    assert [e.type for e in finished] == ["run.finished"]
+    assert await store.status("whole") == "queued"
+    assert await redis_async.zcard(SUBMITTING) == 0 and await store.settle_submits() == 0
 
 
 async def test_a_run_has_one_entry_and_a_submit_left_half_done_is_queued_by_its_retry(

@@ -13,6 +13,7 @@ from hypereyes_orchestrator.api import (
     TurnRecord,
     Usage,
 )
+from hypereyes_orchestrator.store import SUBMIT_INTERRUPTED
 from hypereyes_policy_sim.requestlog import Answered, digest
 from tests.chaos.checker import StoredRun, check
 from tests.chaos.driver import Ask, Attempt, Client, tag
@@ -110,6 +111,20 @@ def test_a_clean_history_meets_every_goal() -> None:
     assert report.goals_met, report.problems
     assert (report.runs, report.statuses["completed"], report.orphaned) == (1, 1, 0)
     assert "| completed" in report.table()
+
+
+def test_a_run_no_client_was_told_of_and_never_queued_is_no_failure() -> None:
+    """An interrupted submit's run, ended by a worker: its client was answered with an
+    error (or never) and tried again; the run was not accepted, so it is not a failure.
+    The same end for a run a client was told of is one."""
+    clients, runs, log = clean()
+    never = history(1, [], ["9-0"])
+    never.info.status, never.info.result = "failed", RunResult.empty("failed", SUBMIT_INTERRUPTED)
+    report = check(clients, [*runs, never], log, cap_peak=SEARCH_CAP)
+    assert report.goals_met, report.problems
+    assert (report.interrupted, report.orphaned) == (1, 1)
+    told = [*clients, client(1, ["9-0"])]
+    assert not check(told, [*runs, never], log, cap_peak=SEARCH_CAP).goals_met
 
 
 def test_a_turn_kept_twice_is_seen_twice_over() -> None:

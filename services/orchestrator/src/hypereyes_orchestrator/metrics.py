@@ -68,6 +68,10 @@ FENCED = Counter(
     "`event`, `checkpoint`, `finish`, `renew`.",
     ["write"],
 )
+SUBMITS_SETTLED = Counter(
+    "hypereyes_runs_submits_settled_total",
+    "Runs an interrupted submit left queued with no stream entry, ended (failed) by this worker.",
+)
 ABANDONED = Counter(
     "hypereyes_runs_abandoned_total",
     "Runs this worker stopped because another worker had taken them over.",

@@ -36,6 +36,7 @@ speak to it.
 import contextlib
 import json
 import re
+import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
@@ -84,6 +85,16 @@ def live_channel(run_id: str) -> str:
     return f"{run_key(run_id)}{LIVE}"
 
 
+SUBMITTING = "hx:{runs}:submitting"
+"""Runs being submitted (id → when, ms by the submitter's clock), until their entry is
+queued. A submit interrupted in between (its submitter killed, Redis lost) leaves a run
+queued that no entry will ever start, and its id here: a worker ends that run."""
+SUBMIT_LEFT_AFTER_MS = 30_000
+"""A submit this old that has not queued its entry was interrupted."""
+SUBMIT_INTERRUPTED = (
+    "its submission was interrupted before it was queued (the submitter was answered with "
+    "an error, or never answered); it never ran"
+)
 FINISHED = "hx:{runs}:finished:"
 """Runs ended, counted per 10-second bucket (`{FINISHED}{ms // BUCKET_MS}`): the queue's
 drain rate, for admission."""
@@ -294,6 +305,18 @@ return {'finished'}
 )
 
 
+# KEYS: run, events. ARGV: _FINISH's. Ends a run an interrupted submit left queued with
+# no entry. → 1, or 0 (it has its entry, has started or ended, or is gone)
+SETTLE = (
+    _FINISH
+    + """
+if redis.call('HGET', KEYS[1], 'status') ~= 'queued' then return 0 end
+if redis.call('HEXISTS', KEYS[1], 'entry') == 1 then return 0 end
+finish(1)
+return 1
+"""
+)
+
 # KEYS: workers, stream. ARGV: group. What admission needs, in one round trip by the
 # server's clock. → {live workers, stream length, pending, runs ended, over how many ms}
 ADMISSION = (
@@ -415,20 +438,27 @@ class RunStore:
             register(x) for x in (EMIT, RELEASE, REFUND, KEEP)
         )
         self._finish, self._cancel, self._bind = register(FINISH), register(CANCEL), register(BIND)
+        self._settle = register(SETTLE)
         self._admission = register(ADMISSION)
 
     # Submitters
 
     async def submit(self, run_id: str, request: RunRequest, trace: dict[str, str]) -> bool:
         """Queue a run; False when the id exists already (nothing more is queued). A
-        submit that fails leaves no run behind to wait for an entry never queued (or, when
-        even that fails, one that the same submit tried again queues)."""
+        submit that fails leaves no run behind to wait for an entry never queued: it
+        deletes the run, or the same submit tried again queues it, or a worker ends it
+        (`settle_submits`)."""
         key = run_key(run_id)
+        await self.redis.zadd(SUBMITTING, {run_id: int(time.time() * 1000)})
         made = _text(await self._submit(keys=[key], args=[request.model_dump_json(), self.ttl_s]))
         if made == "exists":
             return False
         try:
-            entry = _text(await self.redis.xadd(STREAM, {"run": run_id, "trace": dumps(trace)}))
+            async with self.redis.pipeline(transaction=True) as pipe:
+                pipe.xadd(STREAM, {"run": run_id, "trace": dumps(trace)})
+                pipe.zrem(SUBMITTING, run_id)
+                added, _ = await pipe.execute()
+            entry = _text(added)
         except BaseException:  # a Redis error, or the submitter cancelled
             if made == "new":
                 with contextlib.suppress(RedisError):
@@ -438,6 +468,27 @@ class RunStore:
             await self.drop(entry)  # a submit beside this one queued the run first
             return False
         return True
+
+    async def settle_submits(self, *, left_after_ms: int = SUBMIT_LEFT_AFTER_MS) -> int:
+        """End (failed, saying why) the runs that submits interrupted `left_after_ms` ago
+        or more left queued with no entry; how many. No client was told of them as
+        accepted, and they held their key's run slots."""
+        cutoff = int(time.time() * 1000) - left_after_ms
+        stale: list[Any] = await self.redis.zrangebyscore(SUBMITTING, "-inf", cutoff, 0, 100)
+        result = RunResult.empty("failed", SUBMIT_INTERRUPTED)
+        args: list[str | int] = [
+            "failed",
+            result.model_dump_json(),
+            _finished(result),
+            self.ttl_s,
+            EVENTS_MAXLEN,
+        ]
+        ended = 0
+        for run_id in map(_text, stale):
+            keys = [run_key(run_id), events_key(run_id)]
+            ended += int(await self._settle(keys=keys, args=args))
+            await self.redis.zrem(SUBMITTING, run_id)
+        return ended
 
     async def info(self, run_id: str) -> RunInfo:
         key = run_key(run_id)

@@ -419,6 +419,10 @@ class Worker:
         lag, pending = await self._store.publish(self.name, alive_ms=self._idle_ms)
         metrics.BACKLOG.set(lag)
         metrics.PENDING.set(pending)
+        settled = await self._store.settle_submits()
+        if settled:
+            metrics.SUBMITS_SETTLED.inc(settled)
+            log.warning("ended %d runs that interrupted submits left unqueued", settled)
 
     @staticmethod
     async def _wait(event: asyncio.Event, timeout_s: float) -> None:
