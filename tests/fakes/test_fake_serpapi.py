@@ -249,6 +249,9 @@ def test_peak_inflight_with_concurrency() -> None:
     assert stats["peak_inflight"] == n
     assert stats["inflight"] == 0
     assert stats["requests"] == n
+    at_peak = stats["at_peak"]  # what each search was doing when the peak was reached
+    assert len(at_peak) == n and {f["engine"] for f in at_peak} == {"google"}
+    assert all(f["doing"] in ("answering", "waiting (latency)") for f in at_peak)
     assert stats["by_engine"] == {"google": n}
     assert sorted(stats["queries"]) == sorted(f"q{i}" for i in range(n))
 
@@ -289,6 +292,7 @@ def test_reset(client: httpx.Client) -> None:
         "by_engine": {},
         "inflight": 0,
         "peak_inflight": 0,
+        "at_peak": [],
         "queries": [],
         "failures": 0,
         "fetched_sha256": [],
