@@ -475,6 +475,8 @@ class RunStore:
         accepted, and they held their key's run slots."""
         cutoff = int(time.time() * 1000) - left_after_ms
         stale: list[Any] = await self.redis.zrangebyscore(SUBMITTING, "-inf", cutoff, 0, 100)
+        if not stale:  # every tick of every worker: nothing more to do, nor to encode
+            return 0
         result = RunResult.empty("failed", SUBMIT_INTERRUPTED)
         args: list[str | int] = [
             "failed",
@@ -487,7 +489,7 @@ class RunStore:
         for run_id in map(_text, stale):
             keys = [run_key(run_id), events_key(run_id)]
             ended += int(await self._settle(keys=keys, args=args))
-            await self.redis.zrem(SUBMITTING, run_id)
+        await self.redis.zrem(SUBMITTING, *stale)
         return ended
 
     async def info(self, run_id: str) -> RunInfo:

@@ -348,6 +348,7 @@ class Worker:
                 await self._publish()
                 self._last_tick = time.monotonic()
                 await self._hand_back_left()
+                await self._settle_submits()
             except ResponseError as exc:
                 if "NOGROUP" in str(exc):
                     await self._store.ensure_group()
@@ -373,14 +374,16 @@ class Worker:
             del self._left[run_id]
 
     async def _settle_left(self, run_id: str, entry: str) -> None:
-        if run_id not in self._active and await self._store.release(
-            run_id, self.name, entry, idle_ms=self._idle_ms + 1, why="cut_off"
+        resumed = run_id in self._active  # taken back by this worker since
+        idle_ms = self._idle_ms + 1
+        if not resumed and await self._store.release(
+            run_id, self.name, entry, idle_ms=idle_ms, why="cut_off"
         ):
             return
         if await self._store.refund(run_id, self.name):
             metrics.REFUNDED.inc()
-        if run_id not in self._active:  # not started again before it stopped: goes on at once
-            await self._store.hand_back(self.name, entry, idle_ms=self._idle_ms + 1)
+        if not resumed:  # not started again before it stopped: goes on at once
+            await self._store.hand_back(self.name, entry, idle_ms=idle_ms)
 
     async def _renew(self) -> None:
         waiting = [a for a in self._active.values() if a.alone and not a.started]
@@ -419,6 +422,8 @@ class Worker:
         lag, pending = await self._store.publish(self.name, alive_ms=self._idle_ms)
         metrics.BACKLOG.set(lag)
         metrics.PENDING.set(pending)
+
+    async def _settle_submits(self) -> None:
         settled = await self._store.settle_submits()
         if settled:
             metrics.SUBMITS_SETTLED.inc(settled)
