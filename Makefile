@@ -13,7 +13,7 @@ SCRIPT ?= ask
 PROFILE ?= h100
 LOADTEST_ARGS ?=
 
-.PHONY: up test test-slow test-vllm coverage lint bench env prometheus k6 loadtest chaos
+.PHONY: up test test-slow test-vllm coverage lint bench env prometheus chromium k6 loadtest chaos
 
 $(UV):
 	$(PYTHON) -m venv .tools
@@ -32,7 +32,7 @@ k6: $(K6)
 up: env
 	.venv/bin/hypereyes up
 
-test: lint prometheus $(K6)
+test: lint prometheus chromium $(K6)
 	.venv/bin/python -m pytest $(PYTEST_ARGS)
 
 # The slow tier: the scale tests (a thousand clients waiting on one gateway), minutes each.
@@ -40,7 +40,7 @@ test-slow: env
 	.venv/bin/python -m pytest -m slow $(PYTEST_ARGS)
 
 # The suite under coverage.py, the services' child processes included; the report per file.
-coverage: env prometheus
+coverage: env prometheus chromium
 	rm -rf .coverage-data && mkdir -p .coverage-data
 	.venv/bin/coverage run -m pytest $(PYTEST_ARGS); status=$$?; \
 	  .venv/bin/coverage combine -q && .venv/bin/coverage report $(COVERAGE_ARGS); exit $$status
@@ -60,6 +60,15 @@ prometheus:
 	  export DEBIAN_FRONTEND=noninteractive; \
 	  apt-get install -y -qq --no-install-recommends prometheus >/dev/null 2>&1 || \
 	  { apt-get update -qq && apt-get install -y -qq --no-install-recommends prometheus; }; }
+
+# The run viewer's tests drive a real browser: Debian's chromium, through Playwright (no
+# browser download).
+chromium:
+	@command -v chromium >/dev/null || { \
+	  echo "installing Debian's chromium package for the run viewer's browser tests"; \
+	  export DEBIAN_FRONTEND=noninteractive; \
+	  apt-get install -y -qq --no-install-recommends chromium >/dev/null 2>&1 || \
+	  { apt-get update -qq && apt-get install -y -qq --no-install-recommends chromium; }; }
 
 # The reliability campaign: the stack under random kills, pauses, restarts and upstream
 # faults, its history checked (docs/testing.md#the-reliability-campaign).

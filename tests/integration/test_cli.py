@@ -64,6 +64,8 @@ def test_up_runs_the_stack_and_its_printed_examples_work(redis_url: str, tmp_pat
         second = f"orchestrator worker 2: http://127.0.0.1:{ports['worker'] + 1}"
         assert second in printed
         assert f"gateway (2 processes): {gateway} (log: " in printed
+        assert f"run viewer: {gateway}/ (enter the development API key there once)" in printed
+        assert "run viewer" in httpx.get(f"{gateway}/").text
         assert httpx.get(f"http://127.0.0.1:{ports['worker'] + 1}/readyz").status_code == 200
         key = printed.split("development API key: ", 1)[1].split()[0]
         assert (ROOT / ".hypereyes/dev_api_key").read_text().strip() == key

@@ -17,6 +17,7 @@ from PIL import Image
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
+from hypereyes.images import crop_box, crop_source, decode_image
 from hypereyes_orchestrator.client import OrchestratorClient
 from tests.stack import Stack, stack
 from tests.waits import eventually
@@ -388,3 +389,53 @@ async def test_health_metrics_and_the_openapi_document(hx: Stack) -> None:
     assert {"model", "messages", "stream"} <= set(
         spec["components"]["schemas"]["ChatRequest"]["properties"]
     )
+
+
+async def test_the_runs_images_inputs_as_sent_crops_cut_as_the_worker_cut_them(
+    hx: Stack, http: httpx.AsyncClient
+) -> None:
+    body = {"question": MOSAIC.question, "images": [{"data": data_url()}]}
+    response = await http.post("/v1/ask", json=body, headers={"Accept": "text/event-stream"})
+    run_id = response.headers["x-run-id"]
+    regions = [
+        (event["data"]["image_id"], region)
+        for event in sse_events(response.text)
+        if event["event"] == "tool.started"
+        for region in event["data"]["regions"] or []
+    ]
+    assert len(regions) == len(MOSAIC.pictures)
+    first = await http.get(f"/v1/runs/{run_id}/images/img_0")
+    assert first.status_code == 200 and first.content == jpeg()
+    assert first.headers["content-type"] == "image/jpeg"
+    assert "private" in first.headers["cache-control"]
+    source = crop_source(decode_image(jpeg()).image)
+    for parent, region in regions:
+        assert parent == "img_0"
+        crop = await http.get(f"/v1/runs/{run_id}/images/{region['image_id']}")
+        assert crop.status_code == 200 and crop.headers["content-type"] == "image/png"
+        expected = crop_box(source, region["box"])
+        assert Image.open(io.BytesIO(crop.content)).tobytes() == expected.tobytes()
+    missing = await http.get(f"/v1/runs/{run_id}/images/img_99")
+    assert missing.status_code == 404 and "no image img_99" in missing.json()["error"]["message"]
+    assert (await http.get(f"/v1/runs/{run_id}/images/first")).status_code == 422
+    # Another key's run is no run of this key's, its images included.
+    other = await http.get(f"/v1/runs/{run_id}/images/img_0", headers=hx.headers(1))
+    assert other.status_code == 404
+
+
+async def test_runs_lists_the_keys_own_runs_newest_first(
+    hx: Stack, http: httpx.AsyncClient
+) -> None:
+    asked = []
+    for question in ("Who is on the left?", "And on the right?"):
+        body = {"question": question, "images": [{"data": data_url()}]}
+        asked.append((await http.post("/v1/ask", json=body)).json())
+    listed = (await http.get("/v1/runs", params={"limit": 2})).json()["runs"]
+    assert [run["id"] for run in listed] == [asked[1]["id"], asked[0]["id"]]
+    assert listed[0]["question"] == "And on the right?"
+    assert listed[0]["status"] == "completed" and listed[0]["answer"] == asked[1]["answer"]
+    assert listed[0]["created_at"] <= listed[0]["finished_at"]
+    others = (await http.get("/v1/runs", headers=hx.headers(2))).json()["runs"]
+    assert not {run["id"] for run in others} & {run["id"] for run in asked}
+    too_many = await http.get("/v1/runs", params={"limit": 101})
+    assert too_many.status_code == 422 and "limit" in too_many.text

@@ -167,6 +167,8 @@ def up(host: str, ports: Ports, *, workers: int = 1, gateway_workers: int = 1) -
             for service in services:
                 children.append(_start(service, host, env))
             gateway_url = f"http://{host}:{ports.gateway}"
+            viewer = "the development API key" if key else "an API key"
+            print(f"run viewer: {gateway_url}/ (enter {viewer} there once)", flush=True)
             print(f"{_examples(gateway_url, key)}\nCtrl-C stops everything.", flush=True)
             if not _wait_for_signal(children):
                 raise SystemExit(1)

@@ -106,3 +106,23 @@ class AskResponse(BaseModel):
             overhead=latency.overhead_ms,
         )
         self.trajectory = result.trajectory if trajectory else None
+
+
+class RunListItem(BaseModel):
+    """One of a key's recent runs, as `GET /v1/runs` lists it."""
+
+    id: str
+    status: RunStatus
+    question: str
+    """As the client asked it (at most 300 characters)."""
+    session_id: str | None = None
+    created_at: float
+    finished_at: float | None = None
+    """Unix times (seconds)."""
+    answer: str | None = None
+    error: str | None = None
+
+
+class RunList(BaseModel):
+    runs: list[RunListItem]
+    """Newest first."""

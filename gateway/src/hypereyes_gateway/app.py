@@ -1,5 +1,5 @@
 """The gateway's HTTP app, assembled: its parts, middleware, error handlers and routers
-(`/v1/ask`, `/v1/runs/…`, the OpenAI-compatible API, health, metrics)."""
+(`/v1/ask`, `/v1/runs/…`, the OpenAI-compatible API, health, metrics, the run viewer)."""
 
 import logging
 from collections.abc import AsyncIterator
@@ -18,7 +18,7 @@ from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.inputs import Inputs
 from hypereyes_gateway.openai import router as openai
 from hypereyes_gateway.request_metrics import RequestMetrics
-from hypereyes_gateway.routes import ask, health, runs
+from hypereyes_gateway.routes import ask, health, runs, viewer
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.client import OrchestratorClient
 
@@ -63,6 +63,6 @@ def create_app(settings: GatewaySettings) -> FastAPI:
     )
     errors.install(app)
     mount_metrics(app)
-    for router in (ask.router, runs.router, openai.router, health.router):
+    for router in (ask.router, runs.router, openai.router, health.router, viewer.router):
         app.include_router(router)
     return app

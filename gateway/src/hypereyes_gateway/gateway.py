@@ -9,6 +9,7 @@ and the key's concurrent runs are within bounds), and only then is anything stor
 queued. A refusal at any step leaves nothing behind.
 """
 
+import asyncio
 import contextlib
 import math
 import uuid
@@ -26,10 +27,17 @@ from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.inputs import CheckedImage, Inputs
 from hypereyes_gateway.limits import Decision, Limits
+from hypereyes_gateway.recent import Recent, RecentRuns
 from hypereyes_gateway.sessions import Session, Sessions
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.api import RunInfo, RunOptions
-from hypereyes_orchestrator.client import Backlog, OrchestratorClient, RunNotFound
+from hypereyes_orchestrator.client import (
+    Backlog,
+    ImageNotFound,
+    OrchestratorClient,
+    RunImage,
+    RunNotFound,
+)
 from hypereyes_orchestrator.events import RunEvent
 
 ImageSource = ImageInput | tuple[str, bytes]
@@ -76,6 +84,7 @@ class Gateway:
         self._inputs = inputs
         self._images = ImageStore(redis, ttl_s=settings.ORCH_RUN_TTL_S)
         self._sessions = Sessions(redis, ttl_s=settings.GATEWAY_SESSION_TTL_S)
+        self._recent = RecentRuns(redis, ttl_s=settings.ORCH_RUN_TTL_S)
         self._limits = Limits(
             redis,
             rpm=settings.GATEWAY_RATE_LIMIT_RPM,
@@ -126,6 +135,8 @@ class Gateway:
                 await self._limits.end_run(key_id, run_id)
                 raise _busy(None)
         try:
+            # Listed first: a run whose submit fails is skipped by the list, not lost from it.
+            await self._recent.add(key_id, run_id, question)
             await self._runs.submit(
                 follow_up(asked, history), images, ask.options, run_id=run_id, metadata=metadata
             )
@@ -156,6 +167,27 @@ class Gateway:
         if info is None or info.request.metadata.get("key") != key_id:
             raise ApiError(404, f"no run {run_id!r} (unknown, expired, or another key's)")
         return info
+
+    async def recent(self, key_id: str, limit: int) -> list[tuple[Recent, RunInfo]]:
+        """The key's newest runs still in the store, newest first."""
+        recent = await self._recent.newest(key_id, limit)
+        infos = await asyncio.gather(*(self._found(r.run_id) for r in recent))
+        return [(r, info) for r, info in zip(recent, infos, strict=True) if info is not None]
+
+    async def _found(self, run_id: str) -> RunInfo | None:
+        try:
+            return await self._runs.get(run_id)
+        except RunNotFound:
+            return None
+
+    async def image(self, key_id: str, run_id: str, image_id: str) -> RunImage:
+        await self.info(key_id, run_id)
+        try:
+            return await self._runs.image(run_id, image_id)
+        except ImageNotFound as exc:
+            raise ApiError(404, str(exc), param="image_id", reason="invalid") from None
+        except RunNotFound:  # it expired just now
+            raise ApiError(404, f"no run {run_id!r} (expired)") from None
 
     async def events(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
         await self.info(key_id, run_id)

@@ -1,14 +1,15 @@
-"""`/v1/runs/{run_id}`: a run's state, its events as Server-Sent Events, cancelling it."""
+"""`/v1/runs`: a key's recent runs; a run's state, its events as Server-Sent Events, its
+images, cancelling it."""
 
 from collections.abc import AsyncIterator
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Query, Response
+from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.sse import EventSourceResponse
 from redis.exceptions import RedisError
 
 from hypereyes_gateway import metrics, sse
-from hypereyes_gateway.api import AskResponse
+from hypereyes_gateway.api import AskResponse, RunList, RunListItem
 from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import Gateway
@@ -16,11 +17,37 @@ from hypereyes_gateway.openapi import errors, run_event_stream
 from hypereyes_orchestrator.client import TooSlow
 from hypereyes_orchestrator.events import EventId, RunFinished
 
-router = APIRouter(prefix="/v1/runs/{run_id}", tags=["runs"])
+router = APIRouter(prefix="/v1/runs", tags=["runs"])
+IMAGE_CACHE = "private, max-age=86400, immutable"
+"""A run's image never changes: the browser may keep it, for its own key only."""
+
+
+@router.get("", response_model_exclude_none=True, responses=errors(401, 422))
+async def recent(
+    gateway: GatewayDep, key_id: KeyId, limit: Annotated[int, Query(ge=1, le=100)] = 20
+) -> RunList:
+    """The key's most recent runs (the last 100 at most, while the store keeps them),
+    newest first."""
+    runs = []
+    for asked, info in await gateway.recent(key_id, limit):
+        result = info.result
+        runs.append(
+            RunListItem(
+                id=info.id,
+                status=info.status,
+                question=asked.question,
+                session_id=info.request.metadata.get("session_id"),
+                created_at=info.created_at,
+                finished_at=info.finished_at,
+                answer=result.answer if result else None,
+                error=result.error if result else None,
+            )
+        )
+    return RunList(runs=runs)
 
 
 @router.get(
-    "",
+    "/{run_id}",
     response_model=AskResponse,
     response_model_exclude_none=True,
     responses=errors(401, 404, 422),
@@ -33,7 +60,31 @@ async def run(
 
 
 @router.get(
-    "/events",
+    "/{run_id}/images/{image_id}",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"image/png": {}, "image/jpeg": {}, "image/webp": {}},
+            "description": "The image: an input as it was sent, a crop as a PNG.",
+        },
+        **errors(401, 404, 422),
+    },
+)
+async def image(
+    gateway: GatewayDep,
+    key_id: KeyId,
+    run_id: str,
+    image_id: Annotated[str, Path(pattern=r"^img_\d{1,4}$", examples=["img_1"])],
+) -> Response:
+    """One of the run's images by its id in the run (`img_0` is the first input; the
+    crops follow, as the run's `tool.started` events name them)."""
+    found = await gateway.image(key_id, run_id, image_id)
+    headers = {"Cache-Control": IMAGE_CACHE, "X-Content-Type-Options": "nosniff"}
+    return Response(found.data, media_type=found.media_type, headers=headers)
+
+
+@router.get(
+    "/{run_id}/events",
     # No media type of its own: the 200 is documented as the event stream alone.
     response_class=Response,
     responses={
@@ -56,7 +107,7 @@ async def events(
 
 
 @router.post(
-    "/cancel",
+    "/{run_id}/cancel",
     response_model=AskResponse,
     response_model_exclude_none=True,
     responses=errors(401, 404, 422),

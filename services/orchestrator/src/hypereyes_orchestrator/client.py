@@ -21,6 +21,7 @@ from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import RunInfo, RunOptions, RunRequest, RunResult
 from hypereyes_orchestrator.events import RunEvent, is_event_id
 from hypereyes_orchestrator.follow import EventHub, TooSlow
+from hypereyes_orchestrator.images import ImageNotFound, RunImage, run_image
 from hypereyes_orchestrator.store import (
     RUN_ID,
     RUN_TTL_S,
@@ -30,7 +31,15 @@ from hypereyes_orchestrator.store import (
     RunStore,
 )
 
-__all__ = ["Backlog", "Cancelled", "OrchestratorClient", "RunNotFound", "TooSlow"]
+__all__ = [
+    "Backlog",
+    "Cancelled",
+    "ImageNotFound",
+    "OrchestratorClient",
+    "RunImage",
+    "RunNotFound",
+    "TooSlow",
+]
 
 
 class OrchestratorClient:
@@ -94,6 +103,11 @@ class OrchestratorClient:
         if info.result is None:  # finished runs always hold one; an expired run doesn't
             raise RunNotFound(run_id)
         return info.result
+
+    async def image(self, run_id: str, image_id: str) -> RunImage:
+        """One of the run's images (`img_N`): an input as stored, or a crop as a PNG, cut
+        again from its box. Raises RunNotFound, or ImageNotFound (with why)."""
+        return await run_image(self._store, self._images, run_id, image_id)
 
     async def cancel(self, run_id: str) -> RunInfo:
         """Cancel a run: a queued one ends now, a running one within a heartbeat (its

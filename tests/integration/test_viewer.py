@@ -1,0 +1,214 @@
+"""The run viewer in a real browser: Debian's Chromium, driven by Playwright, on the whole
+stack as real processes. What the page draws is checked against the run's own JSON and
+events; screenshots of finished runs are kept in `.artifacts/viewer/`."""
+
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from playwright.sync_api import Browser, ConsoleMessage, Page, expect, sync_playwright
+
+from demo.mosaics import HERE, MOSAICS
+from tests.procs import ROOT
+from tests.stack import Stack, stack
+
+ARTIFACTS = Path(os.environ.get("HX_ARTIFACTS", ROOT / ".artifacts")) / "viewer"
+MOSAIC = MOSAICS[0]  # two people: two regions, then two queries
+TOO_LARGE = HERE / MOSAICS[1].file  # 182 kB, past the gateway's limit below
+WAIT_MS = 30_000
+
+
+@pytest.fixture(scope="module")
+def hx() -> Iterator[Stack]:
+    # Turns slow enough to reload the page in the middle of a run.
+    with stack(sim_env={"SIM_TTFT_MS": "700"}, GATEWAY_MAX_IMAGE_BYTES=150_000) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        pytest.fail("Debian's chromium is not installed: `make chromium` installs it")
+    with sync_playwright() as playwright:
+        launched = playwright.chromium.launch(executable_path=chromium, headless=True)
+        yield launched
+        launched.close()
+
+
+@pytest.fixture
+def page(browser: Browser, hx: Stack) -> Iterator[Page]:
+    context = browser.new_context(base_url=hx.gateway, viewport={"width": 1280, "height": 900})
+    opened = context.new_page()
+    problems: list[str] = []
+
+    def seen(message: ConsoleMessage) -> None:
+        if message.type == "error":  # a refused policy or a script error shows up here
+            problems.append(message.text)
+
+    opened.on("console", seen)
+    opened.on("pageerror", lambda error: problems.append(str(error)))
+    opened.goto("/")
+    yield opened
+    context.close()
+    # The API's refusals the tests ask for are logged as failed loads; nothing else may be.
+    assert not [p for p in problems if not p.startswith("Failed to load resource")], problems
+
+
+def save_key(page: Page, key: str) -> None:
+    page.fill("#api-key", key)
+    page.click("#key-form button")
+    expect(page.locator("#key-state")).to_have_text("saved in this browser")
+
+
+def ask(page: Page, image: Path, question: str = MOSAIC.question) -> None:
+    page.set_input_files("#image-file", str(image))
+    page.fill("#question", question)
+    page.click("#ask")
+
+
+def run_id_of(page: Page) -> str:
+    return str(page.evaluate("new URLSearchParams(location.hash.slice(1)).get('run')"))
+
+
+def the_run(hx: Stack, run_id: str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The run's JSON and its events, as the API gives them."""
+    with httpx.Client(base_url=hx.gateway, headers=hx.headers(), timeout=30) as client:
+        info = client.get(f"/v1/runs/{run_id}", params={"trajectory": "true"}).json()
+        text = client.get(f"/v1/runs/{run_id}/events").text
+    events = []
+    for block in text.split("\n\n"):
+        fields = dict(line.split(": ", 1) for line in block.splitlines() if ": " in line)
+        if "data" in fields:
+            events.append({"type": fields.get("event"), "data": json.loads(fields["data"])})
+    return info, events
+
+
+def test_a_run_is_drawn_box_by_box_with_its_crops_results_answer_and_cost(
+    page: Page, hx: Stack
+) -> None:
+    save_key(page, hx.keys[0])
+    ask(page, HERE / MOSAIC.file)
+    expect(page.locator("#cost")).to_be_visible(timeout=WAIT_MS)
+    info, events = the_run(hx, run_id_of(page))
+    assert info["status"] == "completed"
+
+    regions = [
+        region
+        for event in events
+        if event["type"] == "tool.started"
+        for region in event["data"]["regions"] or []
+    ]
+    assert len(regions) == len(MOSAIC.pictures)
+    boxes = page.locator(".box")
+    expect(boxes).to_have_count(len(regions))
+    for region in regions:  # each box over the image where the model put it
+        box = page.locator(f".box[data-image-id='{region['image_id']}']")
+        expect(box).to_have_text(region["image_id"])
+        frame = page.locator(".frame").first.bounding_box()
+        drawn = box.bounding_box()
+        assert frame is not None and drawn is not None
+        x1, y1 = region["box"][:2]
+        assert abs(drawn["x"] - (frame["x"] + x1 * frame["width"])) < 3
+        assert abs(drawn["y"] - (frame["y"] + y1 * frame["height"])) < 3
+        crop = page.locator(f".crop[data-image-id='{region['image_id']}']")
+        expect(crop.locator("img.thumb")).to_have_js_property("complete", True)
+        assert crop.locator("img.thumb").evaluate("img => img.naturalWidth") > 0
+        expect(crop.locator(".result").first).to_be_visible()
+    expect(page.locator(".results.pending")).to_have_count(0)
+    queries = [q for e in events if e["type"] == "tool.started" for q in e["data"]["queries"] or []]
+    expect(page.locator(".query")).to_have_count(len(queries))
+
+    expect(page.locator("#answer p")).to_have_text(info["answer"])
+    expected = {
+        "status": info["status"],
+        "prompt_tokens": info["usage"]["prompt_tokens"],
+        "completion_tokens": info["usage"]["completion_tokens"],
+        "tool_rounds": info["tool_rounds"],
+        "tool_invocations": info["tool_invocations"],
+        **{part: f"{round(ms)} ms" for part, ms in info["latency_ms"].items()},
+    }
+    for field, value in expected.items():
+        expect(page.locator(f"#cost dd[data-field='{field}']")).to_have_text(str(value))
+    expect(page.locator(".turn")).to_have_count(len(info["trajectory"]))
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=ARTIFACTS / "finished-run.png", full_page=True)
+
+    # The run is listed, and opened from the list it is drawn the same.
+    page.click("#refresh")
+    listed = page.locator(f"#recent button[data-run-id='{info['id']}']")
+    expect(listed).to_have_text(MOSAIC.question)
+    page.goto("/")
+    page.locator(f"#recent button[data-run-id='{info['id']}']").click()
+    expect(page.locator("#cost")).to_be_visible(timeout=WAIT_MS)
+    expect(page.locator(".box")).to_have_count(len(regions))
+
+
+def test_a_reload_mid_run_resumes_and_draws_nothing_twice(page: Page, hx: Stack) -> None:
+    save_key(page, hx.keys[0])
+    ask(page, HERE / MOSAIC.file)
+    expect(page.locator(".turn")).to_have_count(1, timeout=WAIT_MS)
+    assert page.locator("#cost").is_hidden()  # the run is still going
+    page.reload()
+    expect(page.locator("#cost")).to_be_visible(timeout=WAIT_MS)
+    info, events = the_run(hx, run_id_of(page))
+    turns = page.locator(".turn").evaluate_all("items => items.map(i => i.dataset.turn)")
+    assert turns == [str(n) for n in range(len(info["trajectory"]))]
+    calls = [e for e in events if e["type"] == "tool.started"]
+    expect(page.locator(".call")).to_have_count(len(calls))
+    expect(page.locator(".box")).to_have_count(len(MOSAIC.pictures))
+    expect(page.locator("#answer p")).to_have_text(info["answer"])
+
+
+def test_a_follow_up_reuses_the_sessions_image_and_cancel_ends_a_run(page: Page, hx: Stack) -> None:
+    save_key(page, hx.keys[0])
+    ask(page, HERE / MOSAIC.file)
+    expect(page.locator("#cost")).to_be_visible(timeout=WAIT_MS)
+    first = run_id_of(page)
+    expect(page.locator("#preview")).to_be_hidden()  # asked: the image is the session's
+    page.check("#follow-up")
+    page.fill("#question", "Which of them flew in space?")
+    page.click("#ask")
+    expect(page.locator(".turn")).to_have_count(1, timeout=WAIT_MS)
+    assert run_id_of(page) != first
+    page.click("#cancel")
+    expect(page.locator("#status")).to_have_text("finished: cancelled", timeout=WAIT_MS)
+    info, _ = the_run(hx, run_id_of(page))
+    assert info["status"] == "cancelled"
+    with httpx.Client(base_url=hx.gateway, headers=hx.headers()) as client:
+        assert client.get(f"/v1/runs/{first}").json()["session_id"] == info["session_id"]
+        again = client.get(f"/v1/runs/{info['id']}/images/img_0").content
+    assert again == (HERE / MOSAIC.file).read_bytes()
+    expect(page.locator("#cost dd[data-field='status']")).to_have_text("cancelled")
+
+
+def test_the_apis_errors_are_shown_in_words(page: Page, hx: Stack) -> None:
+    save_key(page, "not-a-key")
+    ask(page, HERE / MOSAIC.file)
+    expect(page.locator("#error")).to_contain_text("The API key was refused")
+    save_key(page, hx.keys[1])
+    ask(page, TOO_LARGE)
+    expect(page.locator("#error")).to_contain_text("the limit is 150,000")
+    page.fill("#run-id", "run_none")
+    page.click("#open-form button")
+    expect(page.locator("#error")).to_contain_text("no run 'run_none'")
+
+
+def test_the_page_is_served_under_a_strict_content_security_policy(hx: Stack) -> None:
+    page = httpx.get(f"{hx.gateway}/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    policy = page.headers["content-security-policy"]
+    assert "script-src 'self'" in policy and "unsafe-inline" not in policy
+    assert '<script type="module" src="/viewer/viewer.js">' in page.text
+    assert (
+        httpx.get(f"{hx.gateway}/viewer/viewer.js")
+        .headers["content-type"]
+        .startswith("text/javascript")
+    )
+    missing = httpx.get(f"{hx.gateway}/viewer/secrets.txt")
+    assert missing.status_code == 404 and "no file" in missing.json()["error"]["message"]
