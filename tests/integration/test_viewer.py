@@ -4,6 +4,7 @@ events; screenshots of finished runs are kept in `.artifacts/viewer/`."""
 
 import json
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,6 +15,7 @@ import pytest
 from playwright.sync_api import Browser, ConsoleMessage, Page, expect, sync_playwright
 
 from demo.mosaics import HERE, MOSAICS
+from tests.balancer import Balancer
 from tests.procs import ROOT
 from tests.stack import Stack, stack
 
@@ -23,11 +25,22 @@ TOO_LARGE = HERE / MOSAICS[1].file  # 182 kB, past the gateway's limit below
 WAIT_MS = 30_000
 
 
+RPM = 20
+
+
 @pytest.fixture(scope="module")
 def hx() -> Iterator[Stack]:
     # Turns slow enough to reload the page in the middle of a run.
-    with stack(sim_env={"SIM_TTFT_MS": "700"}, GATEWAY_MAX_IMAGE_BYTES=150_000) as running:
-        yield running
+    sim = {"SIM_TTFT_MS": "700"}
+    with stack(sim_env=sim, GATEWAY_MAX_IMAGE_BYTES=150_000, GATEWAY_RATE_LIMIT_RPM=RPM) as up:
+        yield up
+
+
+@pytest.fixture(scope="module")
+def network(hx: Stack) -> Iterator[Balancer]:
+    """Between the browser and the gateway, a network that can be cut."""
+    with Balancer([int(hx.gateway.rpartition(":")[2])]).running() as balancer:
+        yield balancer
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +55,8 @@ def browser() -> Iterator[Browser]:
 
 
 @pytest.fixture
-def page(browser: Browser, hx: Stack) -> Iterator[Page]:
-    context = browser.new_context(base_url=hx.gateway, viewport={"width": 1280, "height": 900})
+def page(browser: Browser, network: Balancer) -> Iterator[Page]:
+    context = browser.new_context(base_url=network.url, viewport={"width": 1280, "height": 900})
     opened = context.new_page()
     problems: list[str] = []
 
@@ -138,6 +151,10 @@ def test_a_run_is_drawn_box_by_box_with_its_crops_results_answer_and_cost(
     expect(page.locator(".turn")).to_have_count(len(info["trajectory"]))
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=ARTIFACTS / "finished-run.png", full_page=True)
+    page.set_viewport_size({"width": 390, "height": 844})  # a phone: nothing wider than it
+    assert page.evaluate("document.documentElement.scrollWidth") <= 390
+    page.screenshot(path=ARTIFACTS / "finished-run-phone.png", full_page=True)
+    page.set_viewport_size({"width": 1280, "height": 900})
 
     # The run is listed, and opened from the list it is drawn the same.
     page.click("#refresh")
@@ -149,12 +166,8 @@ def test_a_run_is_drawn_box_by_box_with_its_crops_results_answer_and_cost(
     expect(page.locator(".box")).to_have_count(len(regions))
 
 
-def test_a_reload_mid_run_resumes_and_draws_nothing_twice(page: Page, hx: Stack) -> None:
-    save_key(page, hx.keys[0])
-    ask(page, HERE / MOSAIC.file)
-    expect(page.locator(".turn")).to_have_count(1, timeout=WAIT_MS)
-    assert page.locator("#cost").is_hidden()  # the run is still going
-    page.reload()
+def drawn_once(page: Page, hx: Stack) -> None:
+    """Once the run finished: each turn, call and box on the page once, as the run has them."""
     expect(page.locator("#cost")).to_be_visible(timeout=WAIT_MS)
     info, events = the_run(hx, run_id_of(page))
     turns = page.locator(".turn").evaluate_all("items => items.map(i => i.dataset.turn)")
@@ -163,6 +176,42 @@ def test_a_reload_mid_run_resumes_and_draws_nothing_twice(page: Page, hx: Stack)
     expect(page.locator(".call")).to_have_count(len(calls))
     expect(page.locator(".box")).to_have_count(len(MOSAIC.pictures))
     expect(page.locator("#answer p")).to_have_text(info["answer"])
+
+
+def test_a_reload_mid_run_resumes_and_draws_nothing_twice(page: Page, hx: Stack) -> None:
+    save_key(page, hx.keys[0])
+    ask(page, HERE / MOSAIC.file)
+    expect(page.locator(".turn")).to_have_count(1, timeout=WAIT_MS)
+    assert page.locator("#cost").is_hidden()  # the run is still going
+    page.reload()
+    drawn_once(page, hx)
+
+
+def test_a_dropped_connection_resumes_after_the_last_event_drawn(
+    page: Page, hx: Stack, network: Balancer
+) -> None:
+    save_key(page, hx.keys[0])
+    ask(page, HERE / MOSAIC.file)
+    expect(page.locator(".turn")).to_have_count(1, timeout=WAIT_MS)
+    network.cut()  # the stream is reset mid-run, and the gateway can't be reached
+    try:
+        expect(page.locator("#status")).to_contain_text("connection lost; resuming after event")
+    finally:
+        network.mend()
+    drawn_once(page, hx)
+
+
+def test_an_image_is_picked_from_the_keyboard(page: Page) -> None:
+    page.focus("#api-key")
+    for _ in range(4):  # the key, its button, then the image's
+        page.keyboard.press("Tab")
+        if page.evaluate("document.activeElement.id") == "choose":
+            break
+    assert page.evaluate("document.activeElement.id") == "choose"
+    with page.expect_file_chooser() as chooser:
+        page.keyboard.press("Enter")
+    chooser.value.set_files(str(HERE / MOSAIC.file))
+    expect(page.locator("#preview")).to_be_visible()
 
 
 def test_a_follow_up_reuses_the_sessions_image_and_cancel_ends_a_run(page: Page, hx: Stack) -> None:
@@ -194,6 +243,15 @@ def test_the_apis_errors_are_shown_in_words(page: Page, hx: Stack) -> None:
     save_key(page, hx.keys[1])
     ask(page, TOO_LARGE)
     expect(page.locator("#error")).to_contain_text("the limit is 150,000")
+    save_key(page, hx.keys[2])
+    page.set_input_files("#image-file", str(HERE / MOSAIC.file))
+    page.fill("#question", MOSAIC.question)
+    for _ in range(2 * RPM):  # each counts against the key's minute (then is refused)
+        answer = httpx.post(f"{hx.gateway}/v1/ask", json={"question": ""}, headers=hx.headers(2))
+        if answer.status_code == 429:
+            break
+    page.click("#ask")  # within the time the minute gives back one request
+    expect(page.locator("#error")).to_contain_text(re.compile(r"\(try again in \d+ s\)"))
     page.fill("#run-id", "run_none")
     page.click("#open-form button")
     expect(page.locator("#error")).to_contain_text("no run 'run_none'")

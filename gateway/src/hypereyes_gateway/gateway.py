@@ -12,6 +12,7 @@ queued. A refusal at any step leaves nothing behind.
 import asyncio
 import contextlib
 import math
+import time
 import uuid
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
@@ -182,12 +183,16 @@ class Gateway:
 
     async def image(self, key_id: str, run_id: str, image_id: str) -> RunImage:
         await self.info(key_id, run_id)
+        began = time.perf_counter()
         try:
-            return await self._runs.image(run_id, image_id)
+            found = await self._runs.image(run_id, image_id)
         except ImageNotFound as exc:
             raise ApiError(404, str(exc), param="image_id", reason="invalid") from None
         except RunNotFound:  # it expired just now
             raise ApiError(404, f"no run {run_id!r} (expired)") from None
+        kind = "crop" if found.crop else "input"
+        metrics.RUN_IMAGE.labels(kind).observe(time.perf_counter() - began)
+        return found
 
     async def events(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
         await self.info(key_id, run_id)

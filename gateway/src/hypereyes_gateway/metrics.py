@@ -34,3 +34,10 @@ FETCH = Histogram(
     "Fetching one image URL, redirects included.",
     buckets=LATENCY_BUCKETS_S,
 )
+RUN_IMAGE = Histogram(
+    "hypereyes_gateway_run_image_seconds",
+    "Serving one of a run's images (`/v1/runs/{id}/images/…`): an input read as stored, or "
+    "a crop cut again from it.",
+    ["kind"],
+    buckets=LATENCY_BUCKETS_S,
+)

@@ -76,6 +76,7 @@ function newRun(id) {
   for (const part of ["error", "answer", "cost"]) $(part).hidden = true;
   $("turns").replaceChildren();
   $("cancel").disabled = false;
+  if (matchMedia("(max-width: 50rem)").matches) $("run").scrollIntoView(); // a phone: the form is above
   return run;
 }
 
@@ -485,13 +486,8 @@ function start() {
       $("preview").hidden = true;
     }
   });
+  $("choose").addEventListener("click", () => $("image-file").click());
   const drop = $("drop");
-  drop.addEventListener("keydown", (key) => {
-    if (key.key === "Enter" || key.key === " ") {
-      key.preventDefault();
-      $("image-file").click();
-    }
-  });
   drop.addEventListener("dragover", (over) => {
     over.preventDefault();
     drop.classList.add("over");

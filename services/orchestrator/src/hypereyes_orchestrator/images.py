@@ -11,6 +11,7 @@ import io
 import re
 from dataclasses import dataclass
 
+from opentelemetry import trace
 from PIL import Image
 
 from hypereyes.images import ImageError, crop_box, crop_source, decode_image, encode_png
@@ -23,6 +24,9 @@ _MEDIA_TYPES = {"JPEG": "image/jpeg", "PNG": "image/png", "WEBP": "image/webp"}
 _MEDIA_TYPES |= {"GIF": "image/gif", "BMP": "image/bmp"}
 
 
+_tracer = trace.get_tracer(__name__)
+
+
 class ImageNotFound(LookupError):
     """The run has no such image (not issued yet, a box that could not be cut, or expired)."""
 
@@ -31,6 +35,8 @@ class ImageNotFound(LookupError):
 class RunImage:
     data: bytes
     media_type: str
+    crop: bool = False
+    """Cut again for this request (an input is read as stored)."""
 
 
 @dataclass(frozen=True)
@@ -58,8 +64,11 @@ async def run_image(store: RunStore, images: ImageStore, run_id: str, image_id: 
     if source is None or int(source[1]) >= len(inputs):
         raise ImageNotFound(f"{image_id} is cut from {chain[0]}, which is not an input")
     data = await _input(images, inputs[int(source[1])], chain[0])
-    png = await asyncio.to_thread(_recut, data, chain[1:], cuts)
-    return RunImage(png, "image/png")
+    attributes: dict[str, str | int] = {"run.id": run_id, "image.id": image_id}
+    attributes["image.crops"] = len(chain) - 1  # cuts from the input down to this one
+    with _tracer.start_as_current_span("recut crop", attributes=attributes):
+        png = await asyncio.to_thread(_recut, data, chain[1:], cuts)
+    return RunImage(png, "image/png", crop=True)
 
 
 async def _input(images: ImageStore, sha256: str, image_id: str) -> bytes:
