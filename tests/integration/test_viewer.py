@@ -2,6 +2,7 @@
 stack as real processes. What the page draws is checked against the run's own JSON and
 events; screenshots of finished runs are kept in `.artifacts/viewer/`."""
 
+import base64
 import json
 import os
 import re
@@ -212,6 +213,39 @@ def test_an_image_is_picked_from_the_keyboard(page: Page) -> None:
         page.keyboard.press("Enter")
     chooser.value.set_files(str(HERE / MOSAIC.file))
     expect(page.locator("#preview")).to_be_visible()
+
+
+DROP = """([data, how]) => {
+  const bytes = Uint8Array.from(atob(data), (c) => c.charCodeAt(0));
+  const files = new DataTransfer();
+  files.items.add(new File([bytes], "two_people.jpg", { type: "image/jpeg" }));
+  const event = how === "drop"
+    ? new DragEvent("drop", { dataTransfer: files, bubbles: true, cancelable: true })
+    : new ClipboardEvent("paste", { clipboardData: files, bubbles: true, cancelable: true });
+  (how === "drop" ? document.getElementById("drop") : document).dispatchEvent(event);
+}"""
+
+
+def test_an_image_dropped_or_pasted_is_picked_and_a_url_is_asked_within_its_budgets(
+    page: Page, hx: Stack
+) -> None:
+    data = base64.b64encode((HERE / MOSAIC.file).read_bytes()).decode()
+    for how in ("drop", "paste"):
+        page.evaluate("document.getElementById('preview').hidden = true")
+        page.evaluate(DROP, [data, how])
+        expect(page.locator("#preview")).to_be_visible()
+    save_key(page, hx.keys[0])
+    page.fill("#image-url", f"{hx.images}/{MOSAIC.file}")  # a URL instead of the file
+    expect(page.locator("#preview")).to_be_hidden()
+    page.click("summary")
+    page.fill("#max-turns", "2")
+    page.fill("#question", MOSAIC.question)
+    page.click("#ask")
+    expect(page.locator("#cost")).to_be_visible(timeout=WAIT_MS)
+    info, _ = the_run(hx, run_id_of(page))
+    assert len(info["trajectory"]) == 2  # the heuristic answers at its third turn
+    expect(page.locator(".turn")).to_have_count(2)
+    expect(page.locator("#status")).to_have_text(f"finished: {info['status']}")
 
 
 def test_a_follow_up_reuses_the_sessions_image_and_cancel_ends_a_run(page: Page, hx: Stack) -> None:
