@@ -4,10 +4,12 @@ import asyncio
 from collections.abc import AsyncIterator
 
 import pytest
+from prometheus_client import REGISTRY
 
 from hypereyes.redis_client import RedisClient, create_redis
 from hypereyes.settings import ServiceSettings
 from hypereyes_search.limiter import MAX_HANDOFFS, InflightLimiter, Overloaded
+from tests.waits import eventually
 
 
 @pytest.fixture
@@ -109,3 +111,22 @@ async def test_a_lease_reaped_after_a_stall_is_never_handed_over(redis: RedisCli
     await other.release(taken)
     await stalled.release(await asyncio.wait_for(waiter, 5))
     assert await redis.zcard(stalled.key) == 0
+
+
+async def test_a_held_lease_redis_lost_is_put_back_and_counts_again(redis: RedisClient) -> None:
+    one = limiter(redis, 1, ttl=0.4)  # renewed every 0.1 s
+    lease = await one.acquire(timeout_s=1)
+    before = REGISTRY.get_sample_value("hypereyes_search_leases_put_back_total") or 0
+    await redis.zrem(one.key, lease)  # as a Redis restart that lost its last writes does
+
+    async def back() -> bool:
+        return await redis.zscore(one.key, lease) is not None
+
+    await eventually(back, timeout_s=5, what="the lost lease to be put back")
+    assert REGISTRY.get_sample_value("hypereyes_search_leases_put_back_total") == before + 1
+    other = limiter(redis, 1)
+    with pytest.raises(Overloaded):  # the slot is counted as taken again
+        await other.acquire(timeout_s=0.3)
+    await one.release(lease)
+    await other.release(await other.acquire(timeout_s=1))
+    assert await redis.zcard(one.key) == 0

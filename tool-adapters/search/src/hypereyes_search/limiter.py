@@ -3,7 +3,10 @@
 Each request in flight holds a lease: a member of the sorted set `hx:limit:search:inflight`
 scored by its expiry (Redis server time, so replicas' clocks don't matter). A replica
 renews its leases while it holds them; a replica that dies stops renewing, and its leases
-are reaped `SEARCH_LEASE_TTL_S` later by the next acquirer.
+are reaped `SEARCH_LEASE_TTL_S` later by the next acquirer. A held lease that Redis no
+longer has (a restart lost its last writes: `appendfsync everysec` can lose about a second
+of acknowledged ones; or it was reaped while its replica stalled) is put back at the next
+renewal: its request is still in flight, so the count is true again within a quarter TTL.
 
 Within a replica, waiters queue first-in first-out and only the head of the queue polls
 Redis, so a thousand waiters cost one Redis call per poll tick. A released lease goes
@@ -66,6 +69,18 @@ return alive
 )
 
 
+# Adds the leases back, expiring a TTL from now.
+_PUT_BACK = (
+    LUA_NOW_MS
+    + """
+for i = 2, #ARGV do
+  redis.call('ZADD', KEYS[1], now + tonumber(ARGV[1]), ARGV[i])
+end
+redis.call('PEXPIRE', KEYS[1], tonumber(ARGV[1]) * 2)
+"""
+)
+
+
 class Overloaded(Exception):
     """No in-flight slot could be had: the queue is full or the wait ran out."""
 
@@ -105,6 +120,7 @@ class InflightLimiter:
         self._poll_s = poll_interval_s
         self._acquire_script = redis.register_script(_ACQUIRE)
         self._renew_script = redis.register_script(_RENEW)
+        self._put_back_script = redis.register_script(_PUT_BACK)
         self._replica = uuid.uuid4().hex[:12]
         self._ids = itertools.count()
         self._held: dict[str, _Lease] = {}
@@ -267,15 +283,27 @@ class InflightLimiter:
                 log.warning("could not renew %d in-flight leases", len(leases), exc_info=True)
                 pause = min(0.25, pause)
                 continue
+            lost = []
             for lease, ok in zip(leases, alive, strict=True):
                 held = self._held.get(lease)
                 if held is None:
                     continue
                 if ok:
                     held.confirmed_at = asked_at
-                else:  # reaped after a stall: never hand it over again
-                    log.warning("in-flight lease %s expired while held", lease)
+                else:  # never handed over again: another may have had its slot meanwhile
                     held.handoffs = MAX_HANDOFFS
+                    lost.append(lease)
+            await self._put_back(lost)
+
+    async def _put_back(self, leases: list[str]) -> None:
+        """Count again the held leases Redis lost, while their requests are in flight."""
+        still = [lease for lease in leases if lease in self._held]  # not released meanwhile
+        if not still:
+            return
+        log.warning("%d in-flight leases held here were gone from Redis: put back", len(still))
+        metrics.LEASES_PUT_BACK.inc(len(still))
+        with contextlib.suppress(Exception):  # the next renewal tries again
+            await self._put_back_script(keys=[self._key], args=[int(self._ttl_s * 1000), *still])
 
     async def aclose(self) -> None:
         """Stop renewing and give back every lease still held."""

@@ -45,6 +45,11 @@ INFLIGHT = Gauge(
 INFLIGHT_LIMIT = Gauge(
     "hypereyes_search_inflight_limit", "SEARCH_MAX_INFLIGHT, the cap shared by all replicas."
 )
+LEASES_PUT_BACK = Counter(
+    "hypereyes_search_leases_put_back_total",
+    "In-flight leases held by this replica that Redis had lost (a restart that lost its last "
+    "writes, or a stall past the TTL), counted again.",
+)
 QUEUE_LENGTH = Gauge(
     "hypereyes_search_queue_length", "Entries of this replica waiting for an in-flight slot."
 )
