@@ -20,8 +20,9 @@ SLOTS = 16384
 class ClusterServers:
     """`primaries` nodes in `folder`; `url` reaches the cluster through its first node."""
 
-    def __init__(self, folder: Path, primaries: int = 3) -> None:
+    def __init__(self, folder: Path, primaries: int = 3, log_dir: Path | None = None) -> None:
         self.folder = folder
+        self.log_dir = log_dir
         self.ports = [free_port() for _ in range(primaries)]
         # Each bus on a free port of its own: by default it is the port + 10000, past
         # 65535 for many a free port.
@@ -81,7 +82,7 @@ class ClusterServers:
         argv += ["--cluster-port", str(bus), "--cluster-node-timeout", "2000"]
         # A node down takes only its own slots' keys with it, not the whole cluster's.
         argv += ["--cluster-require-full-coverage", "no"]
-        return Process(f"redis-cluster-{port}", argv)
+        return Process(f"redis-cluster-{port}", argv, log_dir=self.log_dir)
 
     def _pings(self, port: int, client: redis.Redis) -> Callable[[], bool]:
         def ping() -> bool:

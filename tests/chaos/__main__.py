@@ -96,9 +96,25 @@ async def campaign(seed: int, plan: Plan, *, cluster: bool) -> Report:
         at_peak = stats["at_peak"]
         for flight in at_peak if isinstance(at_peak, list) else []:
             print(f"    {flight}")
+        for line in _said(stack.logs, CAP_CLUES):
+            print(f"    {line}")
     print(f"  every process's log: {folder / 'logs'}")
     print(f"seed {seed}: {'all goals met' if report.goals_met else 'GOALS MISSED'}", flush=True)
     return report
+
+
+CAP_CLUES = ("gone from Redis: put back", "AOF fsync is taking too long")
+"""What the adapters and Redis log when Redis lost a lease (a clue to a search past the cap)."""
+
+
+def _said(logs: Path, clues: tuple[str, ...]) -> list[str]:
+    """The lines of every log in `logs` with one of `clues`, each with its file's name."""
+    return [
+        f"{path.name}: {line.strip()}"
+        for path in sorted(logs.iterdir())
+        for line in path.read_text(errors="replace").splitlines()
+        if any(clue in line for clue in clues)
+    ]
 
 
 async def _settle(redis: RedisClient) -> None:

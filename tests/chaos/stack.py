@@ -177,7 +177,13 @@ class ChaosStack:
 @contextlib.asynccontextmanager
 async def chaos_stack(folder: Path, seed: int, *, cluster: bool) -> AsyncIterator[ChaosStack]:
     """The stack on one Redis, or on a 3-primary Redis Cluster."""
-    redis = ClusterServers(folder / "redis") if cluster else RedisServer(folder / "redis")
+    logs = folder / "logs"  # Redis's too: what it says of its append-only file at a crash
+    logs.mkdir(exist_ok=True)
+    redis = (
+        ClusterServers(folder / "redis", log_dir=logs)
+        if cluster
+        else RedisServer(folder / "redis", log_dir=logs)
+    )
     stack = ChaosStack(folder, redis)
     try:
         await stack.start_redis()

@@ -162,10 +162,13 @@ class RedisServer:
     append-only file in `folder`, fsynced every second (a crash loses at most about a
     second of writes), and a restart on the same folder loads it back."""
 
-    def __init__(self, folder: Path, port: int | None = None) -> None:
+    def __init__(self, folder: Path, port: int | None = None, log_dir: Path | None = None) -> None:
+        """`log_dir`: where its log goes (each start a file of its own), else the system's
+        temporary folder."""
         self.folder = folder
         self.port = port or free_port()
         self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.log_dir = log_dir
         self._proc: Process | None = None
 
     def start(self) -> None:
@@ -173,7 +176,7 @@ class RedisServer:
         argv = [redis_server_binary(), "--port", str(self.port), "--bind", "127.0.0.1"]
         argv += ["--dir", str(self.folder), "--save", ""]
         argv += ["--appendonly", "yes", "--appendfsync", "everysec"]
-        proc = self._proc = Process("redis", argv)
+        proc = self._proc = Process("redis", argv, log_dir=self.log_dir)
 
         def up() -> bool:
             if not proc.alive():
