@@ -348,6 +348,51 @@ async def test_openai_sdk_streams_reasoning_then_content_then_usage(hx: Stack) -
     await client.close()
 
 
+async def test_parameters_that_change_nothing_are_accepted_ignored_and_named(hx: Stack) -> None:
+    """What GuideLLM, LangChain and the like send: OpenAI's parameters the agent does not
+    use, vLLM's sampling extensions, a field neither has; as vLLM, accepted and named."""
+    client = openai_client(hx)
+    raw = await client.chat.completions.with_raw_response.create(
+        model="hypereyes",
+        messages=[{"role": "user", "content": "Who commanded STS-93?"}],
+        stop=None,
+        n=1,
+        presence_penalty=0.5,
+        frequency_penalty=0.1,
+        logprobs=False,
+        parallel_tool_calls=False,
+        store=False,
+        service_tier="auto",
+        prompt_cache_key="k",
+        safety_identifier="user-1",
+        reasoning_effort="low",
+        user="someone",
+        tools=[],
+        response_format={"type": "text"},
+        extra_body={"ignore_eos": False, "top_k": 20, "min_p": 0.1, "beam": 4},
+    )
+    completion = raw.parse()
+    assert completion.choices[0].message.content
+    named = raw.headers["x-hypereyes-ignored-params"].split(", ")
+    assert named == sorted(named)
+    expected = {"presence_penalty", "frequency_penalty", "parallel_tool_calls", "store"}
+    expected |= {"service_tier", "prompt_cache_key", "safety_identifier", "reasoning_effort"}
+    expected |= {"user", "tools", "response_format", "ignore_eos", "top_k", "min_p", "beam"}
+    assert set(named) == expected  # `stop: null` asks for nothing: not named
+    plain = await client.chat.completions.with_raw_response.create(
+        model="hypereyes", messages=[{"role": "user", "content": "Who commanded STS-93?"}]
+    )
+    assert "x-hypereyes-ignored-params" not in plain.headers
+    await client.close()
+
+
+async def test_health_is_there_under_vllms_name_too(hx: Stack) -> None:
+    async with httpx.AsyncClient(base_url=hx.gateway) as client:
+        for path in ("/health", "/healthz"):
+            response = await client.get(path)
+            assert response.status_code == 200 and response.json() == {"status": "ok"}
+
+
 async def test_openai_sdk_errors_are_openai_errors(hx: Stack) -> None:
     client = openai_client(hx)
     with pytest.raises(openai.BadRequestError, match="`tools` is not supported"):

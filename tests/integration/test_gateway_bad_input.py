@@ -685,7 +685,21 @@ CASES = [
         id="chat-9-images",
     ),
     pytest.param(chat(user(), temperature=3), 400, "temperature", id="chat-temperature-3"),
-    pytest.param(chat(user(), beam=4), 400, "beam: Extra inputs", id="chat-unknown-field"),
+    pytest.param(
+        chat(user(), tool_choice="required"), 400, "`tool_choice` is not supported", id="chat-tc"
+    ),
+    pytest.param(
+        chat(user(), response_format={"type": "json_object"}),
+        400,
+        "`response_format` is not supported: response formats other than text",
+        id="chat-json-mode",
+    ),
+    pytest.param(
+        chat(user(), guided_json={"type": "object"}),
+        400,
+        "`guided_json` is not supported: guided decoding",
+        id="chat-guided-json",
+    ),
     pytest.param(
         Req(content=lambda: b"{", path="/v1/chat/completions"),
         400,

@@ -1,11 +1,15 @@
 """The gateway's OpenAI-compatible chat API: the request it accepts, and the completion and
 chunks it answers with, on the shared schema (`hypereyes.openai_chat`).
 
-The request forbids what the agent does not support: an unknown field is a 400 naming
-it, and parameters of OpenAI's API that would change nothing here (tools, stop sequences,
-several choices, …) are refused by name rather than ignored.
+The request is read as vLLM reads one: a parameter the agent can't honour (tools, stop
+sequences, several choices, a response format, …) is a 400 that names it; any other
+parameter it does not use — OpenAI's (`presence_penalty`, `store`, `service_tier`,
+`reasoning_effort`, …), vLLM's (`ignore_eos`, `top_k`, …) or one outside both — is
+accepted, ignored and listed (`ChatRequest.ignored`), never refused.
 """
 
+import re
+from collections.abc import Callable
 from typing import Annotated, Any, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -20,19 +24,41 @@ from hypereyes.openai_chat import (
 )
 from hypereyes_orchestrator.api import RunStatus
 
-UNSUPPORTED = {
-    "tools": "tool definitions (the agent's tools are its own)",
-    "tool_choice": "tool choice",
-    "functions": "functions",
-    "function_call": "function calls",
-    "parallel_tool_calls": "tool calls",
-    "audio": "audio output",
-    "response_format": "response formats",
-    "logit_bias": "logit bias",
-    "prediction": "predicted outputs",
-    "stop": "stop sequences (the agent's turns have their own)",
+
+def _off(value: Any) -> bool:
+    """A value that asks for nothing: absent, null, false, empty."""
+    return value is None or value is False or value in ("", [], {})
+
+
+# Each parameter whose meaning the agent can't honour: when its value asks for something,
+# and what that would be. Any other value of it changes nothing here.
+REFUSED: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "tools": (_off, "tool definitions (the agent's tools are its own)"),
+    "functions": (_off, "functions (the agent's tools are its own)"),
+    "tool_choice": (lambda v: _off(v) or v in ("none", "auto"), "a tool choice"),
+    "function_call": (lambda v: _off(v) or v in ("none", "auto"), "function calls"),
+    "audio": (_off, "audio output"),
+    "response_format": (
+        lambda v: _off(v) or v == {"type": "text"},
+        "response formats other than text (the agent answers in its own words)",
+    ),
+    "logit_bias": (_off, "logit bias"),
+    "prediction": (_off, "predicted outputs"),
+    "stop": (_off, "stop sequences (the agent's turns have their own)"),
+    "structured_outputs": (_off, "structured outputs"),
+    "guided_json": (_off, "guided decoding"),
+    "guided_regex": (_off, "guided decoding"),
+    "guided_choice": (_off, "guided decoding"),
+    "guided_grammar": (_off, "guided decoding"),
+    "echo": (_off, "echoing the prompt"),
+    "use_beam_search": (_off, "beam search"),
+    "best_of": (lambda v: _off(v) or v == 1, "several candidates (one answer per run)"),
 }
-"""OpenAI's parameters the gateway refuses by name, and what they would have asked for."""
+"""OpenAI's and vLLM's parameters that the gateway refuses when set, and what they would
+have asked for. Every other parameter the agent does not use is accepted and ignored, as
+vLLM does: listed in `X-HyperEyes-Ignored-Params` and the debug log."""
+MAX_LISTED = 32
+_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
 def _refused(param: str, message: str) -> PydanticCustomError:
@@ -58,25 +84,23 @@ class RequestMessage(ChatMessage):
 
 
 class ChatRequest(BaseChatRequest):
-    model_config = ConfigDict(extra="forbid")
+    """What the agent uses of a chat request; anything else is kept in `model_extra`,
+    unused (`ignored`), unless `REFUSED` says it can't be honoured."""
+
+    model_config = ConfigDict(extra="allow")
 
     messages: Annotated[list[RequestMessage], Field(min_length=1)]
     logprobs: bool | None = None
     top_logprobs: int | None = None
     modalities: list[str] | None = None
-    user: str | None = None
-    metadata: dict[str, str] | None = None
-    presence_penalty: float | None = None
-    frequency_penalty: float | None = None
-    store: bool | None = None
 
     @model_validator(mode="before")
     @classmethod
     def _refuse_unsupported(cls, data: Any) -> Any:
         # Before the fields, so that `tools` is named even where the rest is wrong too.
         if isinstance(data, dict):
-            for name, what in UNSUPPORTED.items():
-                if data.get(name) is not None:
+            for name, (harmless, what) in REFUSED.items():
+                if not harmless(data.get(name)):
                     raise _refused(name, f"`{name}` is not supported: {what}")
         return data
 
@@ -89,6 +113,13 @@ class ChatRequest(BaseChatRequest):
         if self.modalities and set(self.modalities) != {"text"}:
             raise _refused("modalities", "only the text modality is supported")
         return self
+
+    @property
+    def ignored(self) -> list[str]:
+        """The parameters set that change nothing here, by name (at most `MAX_LISTED`;
+        a name no header could carry is shown as `?`)."""
+        names = sorted(k for k, v in (self.model_extra or {}).items() if v is not None)
+        return [name if _NAME.match(name) else "?" for name in names[:MAX_LISTED]]
 
 
 class ChatRun(BaseModel):

@@ -3,9 +3,10 @@ agent's answer to the last user message (`conversation`), its search steps as
 `reasoning_content` (`completion`)."""
 
 import asyncio
+import logging
 from collections.abc import AsyncIterator
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Response
 from fastapi.sse import EventSourceResponse
 from redis.exceptions import RedisError
 
@@ -21,6 +22,7 @@ from hypereyes_gateway.openapi import event_stream, openai_errors
 from hypereyes_orchestrator.api import RunInfo, RunOptions
 from hypereyes_orchestrator.client import TooSlow
 
+log = logging.getLogger(__name__)
 # A body without a Content-Type is read as JSON, as it always was here (the SDK sends one).
 router = APIRouter(prefix="/v1", tags=["OpenAI"], strict_content_type=False)
 
@@ -41,10 +43,13 @@ async def models(app: AppParts) -> ModelList:
     },
 )
 async def completions(
-    body: ChatRequest, app: AppParts, gateway: GatewayDep, key_id: KeyId
+    body: ChatRequest, response: Response, app: AppParts, gateway: GatewayDep, key_id: KeyId
 ) -> Completion | EventSourceResponse:
     """An OpenAI-compatible chat completion: the agent's answer to the last user
-    message, its search steps as `reasoning_content`."""
+    message, its search steps as `reasoning_content`. Parameters it does not use are
+    ignored, and named in `X-HyperEyes-Ignored-Params`."""
+    headers = _ignored(body)
+    response.headers.update(headers)
     model = app.settings.GATEWAY_MODEL
     if body.model != model:
         raise ApiError(404, f"the model `{body.model}` does not exist; this server has `{model}`")
@@ -71,13 +76,25 @@ async def completions(
     completion = RunCompletion(run_id, model, body.token_limit)
     if body.stream:
         usage = bool(body.stream_options and body.stream_options.include_usage)
-        return EventSourceResponse(_stream(gateway, key_id, completion, usage))
+        return EventSourceResponse(_stream(gateway, key_id, completion, usage), headers=headers)
     try:
         async with asyncio.timeout(options.timeout_s + QUEUE_GRACE_S):
             info, reasoning = await _collect(gateway, key_id, run_id)
     except TimeoutError:
         raise ApiError(504, f"the run has not finished (run {run_id})") from None
     return completion.response(finished(info), reasoning)
+
+
+IGNORED_HEADER = "X-HyperEyes-Ignored-Params"
+
+
+def _ignored(body: ChatRequest) -> dict[str, str]:
+    """The header naming what the request set that changes nothing here, as vLLM logs it."""
+    ignored = body.ignored
+    if not ignored:
+        return {}
+    log.debug("chat completion: ignored parameters %s", ", ".join(ignored))
+    return {IGNORED_HEADER: ", ".join(ignored)}
 
 
 async def _collect(gateway: Gateway, key_id: str, run_id: str) -> tuple[RunInfo, str]:

@@ -1,5 +1,5 @@
-"""`/healthz` (the process answers) and `/readyz` (it can serve: Redis answers and a worker
-is alive), for probes."""
+"""`/healthz` and `/health` (the process answers) and `/readyz` (it can serve: Redis
+answers and a worker is alive), for probes."""
 
 from typing import Literal
 
@@ -24,7 +24,10 @@ class Ready(BaseModel):
 
 
 @router.get("/healthz")
+@router.get("/health")
 async def healthz() -> Health:
+    """The process answers (`/health` is vLLM's name for it, which OpenAI-compatible
+    tools such as GuideLLM probe)."""
     return Health()
 
 
