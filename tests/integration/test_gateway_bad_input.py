@@ -142,7 +142,7 @@ class Req:
     json: Json | None = None
     """The body, JSON-encoded; Content-Type application/json unless `content_type`."""
     path: str = "/v1/ask"
-    """`{run}` is another key's run id."""
+    """`{run}` is another key's run id, `{response}` its response's (in the body too)."""
     method: str = "POST"
     content: Callable[[], bytes] | None = None
     chunks: Callable[[], Iterator[bytes]] | None = None
@@ -184,6 +184,16 @@ def authed(auth: str | None) -> Req:
 def chat(*messages: dict[str, Any], model: str = "hypereyes", **extra: Any) -> Req:
     body = {"model": model, "messages": list(messages), **extra}
     return Req(json=lambda _: body, path="/v1/chat/completions")
+
+
+def respond(*, model: str = "hypereyes", **fields: Any) -> Req:
+    body = {"model": model, "input": "Who is this?", **fields}
+    return Req(json=lambda _: body, path="/v1/responses")
+
+
+def input_image(url: str) -> list[dict[str, Any]]:
+    content = [{"type": "input_text", "text": "What is this?"}]
+    return [{"role": "user", "content": [*content, {"type": "input_image", "image_url": url}]}]
 
 
 def user(text: str = "Hi?", *images: str) -> dict[str, Any]:
@@ -754,7 +764,96 @@ CASES = [
         "20,000,000 bytes",
         id="chat-body-over-20mb",
     ),
+    # The Responses API
+    pytest.param(respond(input=[]), 400, "input", id="responses-empty-input"),
+    pytest.param(respond(input=42), 400, "input", id="responses-input-a-number"),
+    pytest.param(
+        respond(input=[{"role": "user", "content": [{"type": "input_file", "file_id": "f"}]}]),
+        400,
+        "input",
+        id="responses-input-file",
+    ),
+    pytest.param(
+        respond(input=[{"role": "user", "content": [{"type": "input_image", "file_id": "f"}]}]),
+        400,
+        "files by `file_id` are not supported",
+        id="responses-image-by-file-id",
+    ),
+    pytest.param(
+        respond(input=input_image(data_url(oversized_jpeg()))),
+        400,
+        "over the limit of 10,000,000 bytes",
+        id="responses-image-over-10mb",
+    ),
+    pytest.param(
+        respond(input=input_image("http://127.0.0.1/a.jpg")),
+        400,
+        "127.0.0.1: loopback",
+        id="responses-image-127.0.0.1",
+    ),
+    pytest.param(
+        respond(
+            input=[{"role": "user", "content": "Hi?"}, {"role": "assistant", "content": "Hello."}]
+        ),
+        400,
+        "the last message must be the user's question",
+        id="responses-last-not-user",
+    ),
+    pytest.param(
+        respond(tools=[{"type": "web_search"}]),
+        400,
+        "`tools` is not supported",
+        id="responses-tools",
+    ),
+    pytest.param(
+        respond(text={"format": {"type": "json_object"}}),
+        400,
+        "`text` is not supported: output formats other than text",
+        id="responses-json-format",
+    ),
+    pytest.param(
+        respond(previous_response_id="resp_" + "0" * 32),
+        404,
+        "to continue",
+        id="responses-unknown-previous",
+    ),
+    pytest.param(
+        respond(previous_response_id="{response}"),
+        404,
+        "another key's",
+        id="responses-another-keys-previous",
+    ),
+    pytest.param(respond(model="gpt-4o"), 404, "does not exist", id="responses-unknown-model"),
+    pytest.param(respond(max_output_tokens=0), 400, "max_output_tokens", id="responses-0-tokens"),
+    pytest.param(
+        Req(method="GET", path="/v1/responses/{response}"),
+        404,
+        "another key's",
+        id="responses-another-keys",
+    ),
+    pytest.param(
+        Req(method="POST", path="/v1/responses/{response}/cancel"),
+        404,
+        "another key's",
+        id="responses-cancel-another-keys",
+    ),
+    pytest.param(
+        Req(method="GET", path="/v1/responses/run_abc"),
+        404,
+        "starts with `resp_`",
+        id="responses-not-a-response-id",
+    ),
+    pytest.param(
+        Req(method="GET", path="/v1/responses/{response}?starting_after=-2"),
+        400,
+        "starting_after",
+        id="responses-starting-after-minus-2",
+    ),
 ]
+
+
+def response_of(run_id: str) -> str:
+    return "resp_" + run_id.removeprefix("run_")
 
 
 async def send(client: httpx.AsyncClient, hx: Stack, req: Req, run_id: str) -> httpx.Response:
@@ -765,8 +864,9 @@ async def send(client: httpx.AsyncClient, hx: Stack, req: Req, run_id: str) -> h
         headers["Authorization"] = req.auth
     kwargs: dict[str, Any] = {}
     content_type = req.content_type
-    if req.json is not None:
-        kwargs["content"] = json.dumps(req.json(hx)).encode()
+    if req.json is not None:  # `{response}` in it: another key's response
+        body = json.dumps(req.json(hx)).replace("{response}", response_of(run_id))
+        kwargs["content"] = body.encode()
         content_type = "application/json" if content_type is None else content_type
     elif req.content is not None:
         kwargs["content"] = req.content()
@@ -785,7 +885,7 @@ async def send(client: httpx.AsyncClient, hx: Stack, req: Req, run_id: str) -> h
         kwargs["data"] = req.form or {}
     if content_type:
         headers["Content-Type"] = content_type
-    path = req.path.format(run=run_id)
+    path = req.path.format(run=run_id, response=response_of(run_id))
     return await client.request(req.method, path, headers=headers, **kwargs)
 
 
@@ -799,7 +899,9 @@ async def test_a_bad_request_is_refused_and_leaves_nothing_behind(
     status: int,
     fragment: str,
 ) -> None:
-    run_id = request.getfixturevalue("other_run") if "{run}" in req.path else "run_unused"
+    body = json.dumps(req.json(hx)) if req.json is not None else ""
+    other = any("{run}" in text or "{response}" in text for text in (req.path, body))
+    run_id = request.getfixturevalue("other_run") if other else "run_unused"
     before = await stored(aredis)
     response = await send(http, hx, req, run_id)
 
@@ -808,7 +910,7 @@ async def test_a_bad_request_is_refused_and_leaves_nothing_behind(
     assert "Traceback" not in response.text and 'File "' not in response.text
     error = response.json()["error"]
     assert isinstance(error["message"], str) and fragment in error["message"], error
-    if req.path.startswith("/v1/chat/"):  # OpenAI's shape, for the SDK to raise the right error
+    if req.path.startswith(("/v1/chat/", "/v1/responses")):  # OpenAI's, for the SDK to raise
         assert set(error) == {"message", "type", "param", "code"}, error
         assert error["type"] == "invalid_request_error", error
     else:

@@ -12,11 +12,11 @@ from openapi_spec_validator import validate
 from hypereyes_gateway.api import AskResponse
 from hypereyes_gateway.app import create_app
 from hypereyes_gateway.auth import digest
+from hypereyes_gateway.errors import OPENAI_PATHS
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.events import EVENT_MODELS, EventType
 from tests.integration.test_gateway_bad_input import CASES, Req
 
-OPENAI_PATHS = ("/v1/chat/completions", "/v1/models")
 COMPONENTS = "#/components/schemas/"
 
 
@@ -81,7 +81,8 @@ def test_the_ask_body_is_documented_as_json_and_as_a_form(spec: dict[str, Any]) 
 def test_what_the_bad_input_table_gets_is_documented(
     spec: dict[str, Any], req: Req, status: int
 ) -> None:
-    template, documented = operation(spec, req.method, req.path.format(run="run_1"))
+    path = req.path.format(run="run_1", response="resp_1")
+    template, documented = operation(spec, req.method, path)
     assert str(status) in documented["responses"], f"{req.method} {template} answers {status}"
 
 

@@ -16,6 +16,7 @@ from hypereyes_gateway.deps import Parts, parts_of
 from hypereyes_gateway.fetch import ImageFetcher
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.inputs import Inputs
+from hypereyes_gateway.openai import responses_router
 from hypereyes_gateway.openai import router as openai
 from hypereyes_gateway.request_metrics import RequestMetrics
 from hypereyes_gateway.routes import ask, health, runs, viewer
@@ -63,6 +64,7 @@ def create_app(settings: GatewaySettings) -> FastAPI:
     )
     errors.install(app)
     mount_metrics(app)
-    for router in (ask.router, runs.router, openai.router, health.router, viewer.router):
-        app.include_router(router)
+    routers = (ask, runs, openai, responses_router, health, viewer)
+    for module in routers:
+        app.include_router(module.router)
     return app

@@ -19,7 +19,7 @@ from hypereyes import errors as common
 from hypereyes.openai_chat import OpenAIError, OpenAIErrorResponse
 from hypereyes_gateway import metrics
 
-OPENAI_PATHS = ("/v1/chat/", "/v1/models")
+OPENAI_PATHS = ("/v1/chat/", "/v1/models", "/v1/responses")
 _OPENAI_TYPES = {
     400: ("invalid_request_error", None),
     401: ("invalid_request_error", "invalid_api_key"),

@@ -62,6 +62,8 @@ class Ask:
     session_param: str = "session_id"
     keep_session: bool = True
     """Chat completions carry their context in the request: no session is kept."""
+    tags: dict[str, str] = field(default_factory=dict)
+    """Kept with the run, for the API it came by (a response's `background`, say)."""
 
 
 @dataclass(frozen=True)
@@ -125,7 +127,7 @@ class Gateway:
         run_pixels = stored_pixels + sum(image.pixels for image in checked)
         decision = await self._limits.start_run(key_id, run_id, run_pixels, self._runs.finished)
         _admit(decision, *_KEY_LIMITS[decision.limit or "runs"])
-        metadata = {"key": key_id, "api": ask.api}
+        metadata = {**ask.tags, "key": key_id, "api": ask.api}
         if ask.keep_session:
             metadata["session_id"] = session.id
             # The session names the run before the run exists: a race is refused here,
@@ -174,6 +176,12 @@ class Gateway:
         recent = await self._recent.newest(key_id, limit)
         infos = await asyncio.gather(*(self._found(r.run_id) for r in recent))
         return [(r, info) for r, info in zip(recent, infos, strict=True) if info is not None]
+
+    async def question(self, key_id: str, info: RunInfo) -> str:
+        """The question of the key's run as the client asked it (a follow-up's run asks it
+        with the session's earlier exchanges)."""
+        asked = await self._recent.question(key_id, info.id)
+        return asked if asked is not None else info.request.question
 
     async def _found(self, run_id: str) -> RunInfo | None:
         try:

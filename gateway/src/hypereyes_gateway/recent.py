@@ -64,3 +64,7 @@ class RecentRuns:
             Recent(run_id.decode(), question.decode() if question else "")
             for run_id, question in zip(ids, questions, strict=True)
         ]
+
+    async def question(self, key_id: str, run_id: str) -> str | None:
+        asked: Any = await self._redis.hget(ASKED_KEY.format(key_id), run_id)
+        return asked.decode() if asked is not None else None

@@ -14,6 +14,7 @@ from hypereyes.openai_chat import (
 )
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.openai.protocol import ChatRun, Chunk, Completion
+from hypereyes_gateway.openai.served import run_summary
 from hypereyes_orchestrator.api import RunInfo, RunResult
 
 CHARS_PER_TOKEN = 4
@@ -87,12 +88,7 @@ class RunCompletion:
         )
 
     def _summary(self, result: RunResult) -> ChatRun:
-        return ChatRun(
-            run_id=self.run_id,
-            status=result.status,
-            tool_rounds=result.tool_rounds,
-            tool_invocations=result.tool_invocations,
-        )
+        return run_summary(self.run_id, result)
 
 
 def _usage(result: RunResult) -> CompletionUsage:

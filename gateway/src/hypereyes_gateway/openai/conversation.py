@@ -24,11 +24,12 @@ class Conversation:
     """The earlier exchanges: (what the user asked, what the assistant answered)."""
 
 
-def conversation(messages: Sequence[RequestMessage]) -> Conversation:
+def conversation(messages: Sequence[RequestMessage], *, param: str = "messages") -> Conversation:
+    """`param`: what the request calls the messages, for its errors."""
     turns = [m for m in messages if m.role in ("user", "assistant")]
     if not turns or turns[-1].role != "user":
-        raise ApiError(400, "the last message must be the user's question", param="messages")
-    images = [_image(url) for m in turns if m.role == "user" for url in m.image_urls()]
+        raise ApiError(400, "the last message must be the user's question", param=param)
+    images = [_image(url, param) for m in turns if m.role == "user" for url in m.image_urls()]
     # All images in the last message: the question as trained. Else each message names the
     # images it brought, so "and this one?" stays with its picture.
     named = len(turns[-1].image_urls()) < len(images)
@@ -47,9 +48,9 @@ def conversation(messages: Sequence[RequestMessage]) -> Conversation:
     return Conversation("\n".join(asked), images, history)
 
 
-def _image(url: str) -> ImageInput:
+def _image(url: str, param: str) -> ImageInput:
     if url.startswith("data:"):
         return ImageInput(data=url)
     if len(url) > MAX_URL_CHARS:
-        raise ApiError(400, f"an image URL is over {MAX_URL_CHARS} characters", param="messages")
+        raise ApiError(400, f"an image URL is over {MAX_URL_CHARS} characters", param=param)
     return ImageInput(url=url)

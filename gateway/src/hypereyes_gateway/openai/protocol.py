@@ -25,45 +25,62 @@ from hypereyes.openai_chat import (
 from hypereyes_orchestrator.api import RunStatus
 
 
-def _off(value: Any) -> bool:
+def off(value: Any) -> bool:
     """A value that asks for nothing: absent, null, false, empty."""
     return value is None or value is False or value in ("", [], {})
 
 
 # Each parameter whose meaning the agent can't honour: when its value asks for something,
 # and what that would be. Any other value of it changes nothing here.
-REFUSED: dict[str, tuple[Callable[[Any], bool], str]] = {
-    "tools": (_off, "tool definitions (the agent's tools are its own)"),
-    "functions": (_off, "functions (the agent's tools are its own)"),
-    "tool_choice": (lambda v: _off(v) or v in ("none", "auto"), "a tool choice"),
-    "function_call": (lambda v: _off(v) or v in ("none", "auto"), "function calls"),
-    "audio": (_off, "audio output"),
+Rules = dict[str, tuple[Callable[[Any], bool], str]]
+"""Parameters that can't be honoured: when a value asks for something, and what."""
+REFUSED: Rules = {
+    "tools": (off, "tool definitions (the agent's tools are its own)"),
+    "functions": (off, "functions (the agent's tools are its own)"),
+    "tool_choice": (lambda v: off(v) or v in ("none", "auto"), "a tool choice"),
+    "function_call": (lambda v: off(v) or v in ("none", "auto"), "function calls"),
+    "audio": (off, "audio output"),
     "response_format": (
-        lambda v: _off(v) or v == {"type": "text"},
+        lambda v: off(v) or v == {"type": "text"},
         "response formats other than text (the agent answers in its own words)",
     ),
-    "logit_bias": (_off, "logit bias"),
-    "prediction": (_off, "predicted outputs"),
-    "stop": (_off, "stop sequences (the agent's turns have their own)"),
-    "structured_outputs": (_off, "structured outputs"),
-    "guided_json": (_off, "guided decoding"),
-    "guided_regex": (_off, "guided decoding"),
-    "guided_choice": (_off, "guided decoding"),
-    "guided_grammar": (_off, "guided decoding"),
-    "echo": (_off, "echoing the prompt"),
-    "use_beam_search": (_off, "beam search"),
-    "best_of": (lambda v: _off(v) or v == 1, "several candidates (one answer per run)"),
+    "logit_bias": (off, "logit bias"),
+    "prediction": (off, "predicted outputs"),
+    "stop": (off, "stop sequences (the agent's turns have their own)"),
+    "structured_outputs": (off, "structured outputs"),
+    "guided_json": (off, "guided decoding"),
+    "guided_regex": (off, "guided decoding"),
+    "guided_choice": (off, "guided decoding"),
+    "guided_grammar": (off, "guided decoding"),
+    "echo": (off, "echoing the prompt"),
+    "use_beam_search": (off, "beam search"),
+    "best_of": (lambda v: off(v) or v == 1, "several candidates (one answer per run)"),
 }
 """OpenAI's and vLLM's parameters that the gateway refuses when set, and what they would
 have asked for. Every other parameter the agent does not use is accepted and ignored, as
 vLLM does: listed in `X-HyperEyes-Ignored-Params` and the debug log."""
 MAX_LISTED = 32
-_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
-def _refused(param: str, message: str) -> PydanticCustomError:
+def refused(param: str, message: str) -> PydanticCustomError:
     # The context's `param` names the parameter in the error (`errors.validation_message`).
     return PydanticCustomError("unsupported", message, {"param": param})
+
+
+def refuse_unsupported(data: Any, rules: Rules) -> None:
+    """Raise for the first parameter of `data` that `rules` says can't be honoured."""
+    if isinstance(data, dict):
+        for name, (harmless, what) in rules.items():
+            if not harmless(data.get(name)):
+                raise refused(name, f"`{name}` is not supported: {what}")
+
+
+def ignored(request: BaseModel) -> list[str]:
+    """The parameters a request set that change nothing here (its extra fields, not null),
+    by name: at most `MAX_LISTED`, and `?` for a name no header could carry."""
+    names = sorted(k for k, v in (request.model_extra or {}).items() if v is not None)
+    return [name if NAME.match(name) else "?" for name in names[:MAX_LISTED]]
 
 
 class RequestMessage(ChatMessage):
@@ -75,7 +92,7 @@ class RequestMessage(ChatMessage):
     @model_validator(mode="after")
     def _images_with_data(self) -> Self:
         if any(part.image_url is None for part in self.image_parts()):
-            raise _refused(
+            raise refused(
                 "messages",
                 "an image part needs its `image_url`: images sent by `uuid` alone are not "
                 "supported (the gateway keeps no image between requests)",
@@ -98,28 +115,22 @@ class ChatRequest(BaseChatRequest):
     @classmethod
     def _refuse_unsupported(cls, data: Any) -> Any:
         # Before the fields, so that `tools` is named even where the rest is wrong too.
-        if isinstance(data, dict):
-            for name, (harmless, what) in REFUSED.items():
-                if not harmless(data.get(name)):
-                    raise _refused(name, f"`{name}` is not supported: {what}")
+        refuse_unsupported(data, REFUSED)
         return data
 
     @model_validator(mode="after")
     def _one_text_answer(self) -> Self:
         if (self.n or 1) > 1:
-            raise _refused("n", "`n` > 1 is not supported: one answer per run")
+            raise refused("n", "`n` > 1 is not supported: one answer per run")
         if self.logprobs or self.top_logprobs:
-            raise _refused("logprobs", "`logprobs` is not supported")
+            raise refused("logprobs", "`logprobs` is not supported")
         if self.modalities and set(self.modalities) != {"text"}:
-            raise _refused("modalities", "only the text modality is supported")
+            raise refused("modalities", "only the text modality is supported")
         return self
 
     @property
     def ignored(self) -> list[str]:
-        """The parameters set that change nothing here, by name (at most `MAX_LISTED`;
-        a name no header could carry is shown as `?`)."""
-        names = sorted(k for k, v in (self.model_extra or {}).items() if v is not None)
-        return [name if _NAME.match(name) else "?" for name in names[:MAX_LISTED]]
+        return ignored(self)
 
 
 class ChatRun(BaseModel):

@@ -3,7 +3,6 @@ agent's answer to the last user message (`conversation`), its search steps as
 `reasoning_content` (`completion`)."""
 
 import asyncio
-import logging
 from collections.abc import AsyncIterator
 
 from fastapi import APIRouter, Depends, Response
@@ -18,11 +17,11 @@ from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
 from hypereyes_gateway.openai.completion import RunCompletion, finished
 from hypereyes_gateway.openai.conversation import conversation
 from hypereyes_gateway.openai.protocol import ChatRequest, Chunk, Completion
+from hypereyes_gateway.openai.served import check_model, cut_off, ignored_header, run_options
 from hypereyes_gateway.openapi import event_stream, openai_errors
-from hypereyes_orchestrator.api import RunInfo, RunOptions
+from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
 
-log = logging.getLogger(__name__)
 # A body without a Content-Type is read as JSON, as it always was here (the SDK sends one).
 router = APIRouter(prefix="/v1", tags=["OpenAI"], strict_content_type=False)
 
@@ -48,17 +47,12 @@ async def completions(
     """An OpenAI-compatible chat completion: the agent's answer to the last user
     message, its search steps as `reasoning_content`. Parameters it does not use are
     ignored, and named in `X-HyperEyes-Ignored-Params`."""
-    headers = _ignored(body)
+    headers = ignored_header(body.ignored, "chat completion")
     response.headers.update(headers)
     model = app.settings.GATEWAY_MODEL
-    if body.model != model:
-        raise ApiError(404, f"the model `{body.model}` does not exist; this server has `{model}`")
+    check_model(body.model, model)
     chat = conversation(body.messages)
-    options = RunOptions(
-        temperature=body.temperature if body.temperature is not None else 0.0,
-        top_p=body.top_p if body.top_p is not None else 1.0,
-        seed=body.seed,
-    )
+    options = run_options(body.temperature, body.top_p, body.seed)
     submitted = await gateway.submit(
         key_id,
         Ask(
@@ -85,18 +79,6 @@ async def completions(
     return completion.response(finished(info), reasoning)
 
 
-IGNORED_HEADER = "X-HyperEyes-Ignored-Params"
-
-
-def _ignored(body: ChatRequest) -> dict[str, str]:
-    """The header naming what the request set that changes nothing here, as vLLM logs it."""
-    ignored = body.ignored
-    if not ignored:
-        return {}
-    log.debug("chat completion: ignored parameters %s", ", ".join(ignored))
-    return {IGNORED_HEADER: ", ".join(ignored)}
-
-
 async def _collect(gateway: Gateway, key_id: str, run_id: str) -> tuple[RunInfo, str]:
     reasoning = []
     async for event in gateway.events(key_id, run_id):
@@ -121,7 +103,7 @@ async def _stream(
             if text:
                 yield _frame(completion.chunk(Delta(reasoning_content=text)))
     except (TooSlow, RedisError, ApiError) as exc:  # begun: the error is its last event
-        error = OpenAIError(message=_cut_off(run_id, exc), type="server_error")
+        error = OpenAIError(message=cut_off(run_id, exc), type="server_error")
         yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
         yield sse.done()
         return
@@ -139,13 +121,6 @@ async def _stream(
     if usage:
         yield _frame(completion.usage_chunk(result))
     yield sse.done()
-
-
-def _cut_off(run_id: str, exc: Exception) -> str:
-    if isinstance(exc, ApiError):  # the run is gone
-        return exc.message
-    why = "read too slowly" if isinstance(exc, TooSlow) else "lost the service's store"
-    return f"the stream {why}; the run goes on: read it at /v1/runs/{run_id}"
 
 
 def _frame(data: Chunk | OpenAIErrorResponse, *, exclude_none: bool = False) -> bytes:

@@ -1,0 +1,286 @@
+"""`/v1/responses`: OpenAI's Responses API over the agent's durable runs, as the `openai`
+SDK's `client.responses` speaks it — plain, streamed, and in the background (`background:
+true` answers at once with the run queued behind it; `GET /v1/responses/{id}` reads it,
+`?stream=true&starting_after=N` resumes its events, `…/cancel` cancels it), and
+`previous_response_id` continuing the run's session."""
+
+import asyncio
+from collections.abc import AsyncIterator
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.sse import EventSourceResponse
+from pydantic import BaseModel
+from redis.exceptions import RedisError
+
+from hypereyes_gateway import sse, steps
+from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId
+from hypereyes_gateway.errors import ApiError
+from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
+from hypereyes_gateway.openai import responses_protocol as protocol
+from hypereyes_gateway.openai.conversation import conversation
+from hypereyes_gateway.openai.responses import Asked, EventLog, RunResponse, run_id_of
+from hypereyes_gateway.openai.served import check_model, cut_off, ignored_header, run_options
+from hypereyes_gateway.openapi import event_stream, openai_errors
+from hypereyes_orchestrator.api import RunInfo
+from hypereyes_orchestrator.client import TooSlow
+from hypereyes_orchestrator.events import RunStarted
+
+router = APIRouter(prefix="/v1/responses", tags=["OpenAI"], strict_content_type=False)
+FINAL_EVENTS = {
+    "completed": "response.completed",
+    "incomplete": "response.incomplete",
+    "failed": "response.failed",
+    "cancelled": "response.failed",  # the Responses stream has no event of its own for it
+}
+
+
+@router.post(
+    "",
+    response_model=protocol.Response,
+    response_model_exclude_none=True,
+    responses={
+        **event_stream("With `stream`: the Responses API's events, each numbered."),
+        **openai_errors(400, 401, 404, 409, 410, 413, 429, 503, 504),
+    },
+)
+async def create(
+    body: protocol.ResponseRequest,
+    response: Response,
+    app: AppParts,
+    gateway: GatewayDep,
+    key_id: KeyId,
+) -> protocol.Response | EventSourceResponse:
+    """A response of the agent to `input`: at once with `background` (the run queued),
+    as events with `stream`, else once the run has ended."""
+    headers = ignored_header(body.ignored, "response")
+    response.headers.update(headers)
+    model = app.settings.GATEWAY_MODEL
+    check_model(body.model, model)
+    chat = conversation(body.messages(), param="input")
+    session_id = await _session_of(gateway, key_id, body.previous_response_id)
+    asked = Asked(body.background, body.previous_response_id, body.max_output_tokens)
+    options = run_options(body.temperature, body.top_p, body.seed)
+    submitted = await gateway.submit(
+        key_id,
+        Ask(
+            question=chat.question,
+            images=chat.images,
+            options=options,
+            session_id=session_id,
+            history=chat.history,
+            api="responses",
+            question_param="input",
+            image_param="input_image",
+            session_param="previous_response_id",
+            tags=asked.tags(),
+        ),
+    )
+    run_id = submitted.run_id
+    if body.stream:
+        return EventSourceResponse(_stream(gateway, key_id, run_id, model), headers=headers)
+    if body.background:
+        return RunResponse(await gateway.info(key_id, run_id), model).object()
+    try:
+        async with asyncio.timeout(options.timeout_s + QUEUE_GRACE_S):
+            found = await _steps(gateway, key_id, run_id)
+    except TimeoutError:
+        raise ApiError(504, f"the run has not finished (run {run_id})") from None
+    await gateway.release(key_id, run_id)
+    return RunResponse(await gateway.info(key_id, run_id), model).object(found)
+
+
+@router.get(
+    "/{response_id}",
+    response_model=protocol.Response,
+    response_model_exclude_none=True,
+    responses={
+        **event_stream("With `stream=true`: its events, after `starting_after` when given."),
+        **openai_errors(400, 401, 404),
+    },
+)
+async def retrieve(
+    response_id: str,
+    app: AppParts,
+    gateway: GatewayDep,
+    key_id: KeyId,
+    *,
+    stream: bool = False,
+    starting_after: Annotated[int, Query(ge=-1)] = -1,
+) -> protocol.Response | EventSourceResponse:
+    """The response as it stands; with `stream=true`, its events (all of them again, or
+    those after the sequence number `starting_after`) until it ends."""
+    run_id = run_id_of(response_id)
+    info = await _info(gateway, key_id, response_id)
+    model = app.settings.GATEWAY_MODEL
+    if stream:
+        return EventSourceResponse(_stream(gateway, key_id, run_id, model, starting_after))
+    if info.result is None:
+        return RunResponse(info, model).object()
+    return RunResponse(info, model).object(await _steps(gateway, key_id, run_id))
+
+
+@router.post(
+    "/{response_id}/cancel",
+    response_model=protocol.Response,
+    response_model_exclude_none=True,
+    responses=openai_errors(401, 404),
+)
+async def cancel(
+    response_id: str, app: AppParts, gateway: GatewayDep, key_id: KeyId
+) -> protocol.Response:
+    """Cancel the response's run: a queued one ends now, a running one within about a
+    second (read it again to see it `cancelled`)."""
+    await _info(gateway, key_id, response_id)
+    info = await gateway.cancel(key_id, run_id_of(response_id))
+    return RunResponse(info, app.settings.GATEWAY_MODEL).object()
+
+
+@router.get(
+    "/{response_id}/input_items",
+    response_model=protocol.InputItemList,
+    responses=openai_errors(401, 404),
+)
+async def input_items(
+    response_id: str, request: Request, gateway: GatewayDep, key_id: KeyId
+) -> protocol.InputItemList:
+    """What the response was asked: the question as sent, and the run's images (a
+    session's included), as URLs of `/v1/runs/{run_id}/images/…`."""
+    info = await _info(gateway, key_id, response_id)
+    base = str(request.base_url).rstrip("/")
+    images = [
+        {"type": "input_image", "image_url": f"{base}/v1/runs/{info.id}/images/img_{n}"}
+        for n in range(len(info.request.images))
+    ]
+    text = {"type": "input_text", "text": await gateway.question(key_id, info)}
+    item_id = "msg_in_" + info.id.removeprefix("run_")
+    item: dict[str, Any] = {"id": item_id, "type": "message", "role": "user"}
+    item |= {"status": "completed", "content": [text, *images]}
+    return protocol.InputItemList(data=[item], first_id=item_id, last_id=item_id)
+
+
+async def _info(gateway: Gateway, key_id: str, response_id: str) -> RunInfo:
+    try:
+        return await gateway.info(key_id, run_id_of(response_id))
+    except ApiError as exc:
+        if exc.status != 404:
+            raise
+        raise ApiError(
+            404, f"no response {response_id[:100]!r} (unknown, expired, or another key's)"
+        ) from None
+
+
+async def _session_of(gateway: Gateway, key_id: str, previous: str | None) -> str | None:
+    """The session a follow-up continues: its previous response's."""
+    if previous is None:
+        return None
+    try:
+        info = await gateway.info(key_id, run_id_of(previous))
+    except ApiError as exc:
+        if exc.status != 404:
+            raise
+        raise ApiError(
+            404,
+            f"no response {previous[:100]!r} to continue (unknown, expired, or another key's)",
+            param="previous_response_id",
+        ) from None
+    session_id = info.request.metadata.get("session_id")
+    if session_id is None:
+        raise ApiError(
+            400,
+            f"the response {previous[:100]!r} can't be continued: it has no session",
+            param="previous_response_id",
+        )
+    return session_id
+
+
+async def _steps(gateway: Gateway, key_id: str, run_id: str) -> list[str]:
+    """Follow the run to its end: its search steps, as the reasoning's summary parts."""
+    found: list[str] = []
+    async for event in gateway.events(key_id, run_id):
+        text = steps.describe(event)
+        if text:
+            found.append(text)
+    return found
+
+
+async def _stream(
+    gateway: Gateway, key_id: str, run_id: str, model: str, starting_after: int = -1
+) -> AsyncIterator[bytes]:
+    log = EventLog(starting_after)
+    view = RunResponse(await gateway.info(key_id, run_id), model)
+    item, index = view.reasoning_id, 0
+    frames = [log("response.created", response=_dump(view.object(status="queued")))]
+    started, found = False, list[str]()
+    try:
+        async for event in sse.with_keepalive(gateway.events(key_id, run_id)):
+            if isinstance(event, bytes):
+                yield event
+                continue
+            if isinstance(event.data, RunStarted) and not started:
+                started = True
+                frames.append(
+                    log("response.in_progress", response=_dump(view.object(status="in_progress")))
+                )
+                reasoning = _dump(view.reasoning([], done=False))
+                frames.append(log("response.output_item.added", output_index=0, item=reasoning))
+            text = steps.describe(event)
+            if text and started:
+                frames += _step(log, item, len(found), text)
+                found.append(text)
+            for frame in frames:
+                if frame is not None:
+                    yield frame
+            frames = []
+        view = RunResponse(await gateway.info(key_id, run_id), model)
+    except (TooSlow, RedisError, ApiError) as exc:  # begun: the error is its last event
+        frame = log("error", code="server_error", message=cut_off(run_id, exc), param=None)
+        if frame is not None:
+            yield frame
+        return
+    await gateway.release(key_id, run_id)
+    if started:
+        reasoning = _dump(view.reasoning(found))
+        frames.append(log("response.output_item.done", output_index=0, item=reasoning))
+        index = 1
+    text, _ = view.answer()
+    if text:
+        frames += _answer(log, view, index, text)
+    status = view.status()
+    frames.append(
+        log(FINAL_EVENTS.get(status, "response.completed"), response=_dump(view.object(found)))
+    )
+    for frame in frames:
+        if frame is not None:
+            yield frame
+
+
+def _step(log: EventLog, item: str, number: int, text: str) -> list[bytes | None]:
+    at = {"item_id": item, "output_index": 0, "summary_index": number}
+    return [
+        log("response.reasoning_summary_part.added", **at, part=_summary("")),
+        log("response.reasoning_summary_text.delta", **at, delta=text),
+        log("response.reasoning_summary_text.done", **at, text=text),
+        log("response.reasoning_summary_part.done", **at, part=_summary(text)),
+    ]
+
+
+def _summary(text: str) -> dict[str, str]:
+    return {"type": "summary_text", "text": text}
+
+
+def _answer(log: EventLog, view: RunResponse, index: int, text: str) -> list[bytes | None]:
+    at = {"item_id": view.message_id, "output_index": index, "content_index": 0}
+    empty = {"type": "output_text", "text": "", "annotations": []}
+    return [
+        log("response.output_item.added", output_index=index, item=_dump(view.message(done=False))),
+        log("response.content_part.added", **at, part=empty),
+        log("response.output_text.delta", **at, delta=text, logprobs=[]),
+        log("response.output_text.done", **at, text=text, logprobs=[]),
+        log("response.content_part.done", **at, part={**empty, "text": text}),
+        log("response.output_item.done", output_index=index, item=_dump(view.message())),
+    ]
+
+
+def _dump(model: BaseModel) -> dict[str, object]:
+    return model.model_dump(mode="json", exclude_none=True)
