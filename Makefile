@@ -13,7 +13,7 @@ SCRIPT ?= ask
 PROFILE ?= h100
 LOADTEST_ARGS ?=
 
-.PHONY: up test test-slow test-vllm coverage lint bench env prometheus chromium k6 loadtest chaos
+.PHONY: up test test-slow test-vllm test-guidellm guidellm coverage lint bench env prometheus chromium k6 loadtest chaos
 
 $(UV):
 	$(PYTHON) -m venv .tools
@@ -52,6 +52,19 @@ coverage: env prometheus chromium
 test-vllm: env
 	bash tests/vllm/setup_env.sh
 	.venv/bin/python -m pytest tests/vllm -m vllm -o addopts= -p no:cacheprovider $(PYTEST_ARGS)
+
+# GuideLLM, the vLLM project's benchmark tool, against the gateway's chat endpoint. It needs
+# torch, so it has a venv of its own, by pip (where a CPU build of torch 2.13.0 lies on disk,
+# pip takes it; uv would fetch a CUDA build).
+GUIDELLM := .tools/guidellm/bin/guidellm
+$(GUIDELLM):
+	$(PYTHON) -m venv .tools/guidellm
+	.tools/guidellm/bin/pip install --quiet "torch==2.13.0" "guidellm==0.8.1"
+
+guidellm: $(GUIDELLM)
+
+test-guidellm: env $(GUIDELLM)
+	.venv/bin/python -m pytest tests/guidellm -m guidellm -o addopts= -p no:cacheprovider $(PYTEST_ARGS)
 
 # The observability tests run the real Prometheus server and promtool: Debian's package.
 prometheus:
