@@ -145,6 +145,12 @@ async def test_a_follow_up_continues_the_previous_response_with_its_image(
     async with httpx.AsyncClient(base_url=hx.gateway, headers=hx.headers()) as http:
         image = await http.get(f"/v1/runs/{run_id}/images/img_0")
     assert image.content == (HERE / MOSAIC.file).read_bytes()  # the session's, not resent
+    # A previous output sent back as context, as the SDK's users do: its steps are skipped.
+    carried: Any = [item.model_dump() for item in first.output]
+    again = await client.responses.create(
+        model="hypereyes", input=[*carried, {"role": "user", "content": "And the other one?"}]
+    )
+    assert again.status == "completed"
     with pytest.raises(openai.NotFoundError, match="to continue"):
         await client.responses.create(
             model="hypereyes", input="And then?", previous_response_id="resp_" + "0" * 32

@@ -20,6 +20,11 @@ from tests.balancer import Balancer
 from tests.procs import ROOT
 from tests.stack import Stack, stack
 
+
+def _call(name: str, **arguments: Any) -> str:
+    return f"<tool_call>{json.dumps({'name': name, 'arguments': arguments})}</tool_call>"
+
+
 ARTIFACTS = Path(os.environ.get("HX_ARTIFACTS", ROOT / ".artifacts")) / "viewer"
 MOSAIC = MOSAICS[0]  # two people: two regions, then two queries
 TOO_LARGE = HERE / MOSAICS[1].file  # 182 kB, past the gateway's limit below
@@ -27,12 +32,24 @@ WAIT_MS = 30_000
 
 
 RPM = 20
+FAILING = "Which of these can't be cut or looked up?"
+"""A question the policy answers from a script: a box that can't be cut beside one that
+can, then a query too long to send beside one that isn't; every other, the heuristic."""
+FAILING_TURNS = [
+    "<reason>Search the left picture, and an empty box.</reason>"
+    + _call("image_search", image_id="img_0", area=[[0, 0, 0.5, 1], [0.6, 0.6, 0.6, 0.6]]),
+    "<reason>Look her up.</reason>"
+    + _call("text_search", input=["Eileen Collins", "astronaut " * 120]),
+    "<reason>Done.</reason><answer>Eileen Collins</answer>",
+]
 
 
 @pytest.fixture(scope="module")
-def hx() -> Iterator[Stack]:
+def hx(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    script = tmp_path_factory.mktemp("sim") / "script.jsonl"
+    script.write_text(json.dumps({"question": FAILING, "turns": FAILING_TURNS}) + "\n")
     # Turns slow enough to reload the page in the middle of a run.
-    sim = {"SIM_TTFT_MS": "700"}
+    sim = {"SIM_TTFT_MS": "700", "SIM_SCRIPT": str(script)}
     with stack(sim_env=sim, GATEWAY_MAX_IMAGE_BYTES=150_000, GATEWAY_RATE_LIMIT_RPM=RPM) as up:
         yield up
 
@@ -167,6 +184,28 @@ def test_a_run_is_drawn_box_by_box_with_its_crops_results_answer_and_cost(
     expect(page.locator(".box")).to_have_count(len(regions))
 
 
+def test_a_box_that_cant_be_cut_and_a_search_that_failed_are_shown_as_such(
+    page: Page, hx: Stack
+) -> None:
+    save_key(page, hx.keys[0])
+    ask(page, HERE / MOSAIC.file, FAILING)
+    expect(page.locator("#cost")).to_be_visible(timeout=WAIT_MS)
+    _, events = the_run(hx, run_id_of(page))
+    (call,) = [e["data"] for e in events if e["type"] == "tool.started" and e["data"]["regions"]]
+    good, bad = call["regions"]
+    assert bad["error"] and not good["error"]
+    expect(page.locator(".box")).to_have_count(1)  # the empty box has nothing to draw
+    expect(page.locator(f".crop[data-image-id='{good['image_id']}'] img.thumb")).to_be_visible()
+    failed = page.locator(f".crop.not-cut[data-image-id='{bad['image_id']}'] .failed")
+    expect(failed).to_have_text(f"not cut: {bad['error']}")
+    long_query = page.locator(".query").nth(1)
+    expect(long_query.locator(".results .failed")).to_contain_text(
+        "search failed: the query is over 1000 characters"
+    )
+    expect(page.locator(".query").first.locator(".result").first).to_be_visible()
+    page.screenshot(path=ARTIFACTS / "failures.png", full_page=True)
+
+
 def drawn_once(page: Page, hx: Stack) -> None:
     """Once the run finished: each turn, call and box on the page once, as the run has them."""
     expect(page.locator("#cost")).to_be_visible(timeout=WAIT_MS)
@@ -210,6 +249,7 @@ def test_an_image_is_picked_from_the_keyboard(page: Page) -> None:
             break
     assert page.evaluate("document.activeElement.id") == "choose"
     with page.expect_file_chooser() as chooser:
+        page.evaluate("1")  # a round trip: the browser intercepts the chooser from here on
         page.keyboard.press("Enter")
     chooser.value.set_files(str(HERE / MOSAIC.file))
     expect(page.locator("#preview")).to_be_visible()

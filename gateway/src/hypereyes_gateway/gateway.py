@@ -28,13 +28,14 @@ from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.inputs import CheckedImage, Inputs
 from hypereyes_gateway.limits import Decision, Limits
-from hypereyes_gateway.recent import Recent, RecentRuns
+from hypereyes_gateway.recent import RecentRuns
 from hypereyes_gateway.sessions import Session, Sessions
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.api import RunInfo, RunOptions
 from hypereyes_orchestrator.client import (
     Backlog,
     ImageNotFound,
+    ImagesBusy,
     OrchestratorClient,
     RunImage,
     RunNotFound,
@@ -104,13 +105,13 @@ class Gateway:
         self._inputs.count(len(ask.images), param=ask.image_param)
         _admit(await self._limits.request(key_id), "rate", "requests per minute")
         question = self._inputs.question(ask.question, param=ask.question_param)
-        session = await self._session(key_id, ask.session_id)
-        await self._idle(session)
+        session = await self._session(key_id, ask.session_id, ask.session_param)
+        await self._idle(session, ask.session_param)
         self._inputs.count(len(session.images) + len(ask.images), param=ask.image_param)
         history = self._inputs.context(
             [*await self._earlier(session), *carried], param=ask.session_param
         )
-        stored = await self._stored(session)
+        stored = await self._stored(session, ask.session_param)
         # The run sees the session's images and the new ones: all within one pixel budget.
         stored_pixels = sum(pixels(data) or 0 for data in stored)
         checked = await self._images_of(
@@ -127,7 +128,8 @@ class Gateway:
         run_pixels = stored_pixels + sum(image.pixels for image in checked)
         decision = await self._limits.start_run(key_id, run_id, run_pixels, self._runs.finished)
         _admit(decision, *_KEY_LIMITS[decision.limit or "runs"])
-        metadata = {**ask.tags, "key": key_id, "api": ask.api}
+        # The question as the client asked it: a follow-up's run asks it with its context.
+        metadata = {**ask.tags, "key": key_id, "api": ask.api, "question": question}
         if ask.keep_session:
             metadata["session_id"] = session.id
             # The session names the run before the run exists: a race is refused here,
@@ -136,10 +138,10 @@ class Gateway:
             session.runs.append((named, run_id))
             if not await self._sessions.save(session):
                 await self._limits.end_run(key_id, run_id)
-                raise _busy(None)
+                raise _busy(None, ask.session_param)
         try:
             # Listed first: a run whose submit fails is skipped by the list, not lost from it.
-            await self._recent.add(key_id, run_id, question)
+            await self._recent.add(key_id, run_id)
             await self._runs.submit(
                 follow_up(asked, history), images, ask.options, run_id=run_id, metadata=metadata
             )
@@ -162,6 +164,12 @@ class Gateway:
             reason="recording",
         )
 
+    @staticmethod
+    def question(info: RunInfo) -> str:
+        """The run's question as the client asked it (a follow-up's run asks it with the
+        session's earlier exchanges)."""
+        return info.request.metadata.get("question", info.request.question)
+
     async def info(self, key_id: str, run_id: str) -> RunInfo:
         try:
             info = await self._runs.get(run_id)
@@ -171,17 +179,10 @@ class Gateway:
             raise ApiError(404, f"no run {run_id!r} (unknown, expired, or another key's)")
         return info
 
-    async def recent(self, key_id: str, limit: int) -> list[tuple[Recent, RunInfo]]:
+    async def recent(self, key_id: str, limit: int) -> list[RunInfo]:
         """The key's newest runs still in the store, newest first."""
-        recent = await self._recent.newest(key_id, limit)
-        infos = await asyncio.gather(*(self._found(r.run_id) for r in recent))
-        return [(r, info) for r, info in zip(recent, infos, strict=True) if info is not None]
-
-    async def question(self, key_id: str, info: RunInfo) -> str:
-        """The question of the key's run as the client asked it (a follow-up's run asks it
-        with the session's earlier exchanges)."""
-        asked = await self._recent.question(key_id, info.id)
-        return asked if asked is not None else info.request.question
+        infos = await asyncio.gather(*map(self._found, await self._recent.newest(key_id, limit)))
+        return [info for info in infos if info is not None]
 
     async def _found(self, run_id: str) -> RunInfo | None:
         try:
@@ -198,6 +199,10 @@ class Gateway:
             raise ApiError(404, str(exc), param="image_id", reason="invalid") from None
         except RunNotFound:  # it expired just now
             raise ApiError(404, f"no run {run_id!r} (expired)") from None
+        except ImagesBusy as exc:
+            raise ApiError(
+                503, str(exc), headers={"Retry-After": "1"}, reason="unavailable"
+            ) from None
         kind = "crop" if found.crop else "input"
         metrics.RUN_IMAGE.labels(kind).observe(time.perf_counter() - began)
         return found
@@ -229,7 +234,7 @@ class Gateway:
         await self.info(key_id, run_id)
         return await self._runs.cancel(run_id)
 
-    async def _session(self, key_id: str, session_id: str | None) -> Session:
+    async def _session(self, key_id: str, session_id: str | None, param: str) -> Session:
         if session_id is None:
             return self._sessions.new(key_id)
         session = await self._sessions.get(session_id, key_id)
@@ -237,15 +242,15 @@ class Gateway:
             raise ApiError(
                 404,
                 f"no session {session_id[:80]!r} (unknown, expired, or another key's)",
-                param="session_id",
+                param=param,
                 reason="invalid",
             )
         return session
 
-    async def _idle(self, session: Session) -> None:
+    async def _idle(self, session: Session, param: str) -> None:
         """A follow-up needs the answer before it: refused while the last question runs."""
         if session.runs and not await self._runs.finished([session.runs[-1][1]]):
-            raise _busy(session.runs[-1][1])
+            raise _busy(session.runs[-1][1], param)
 
     async def _images_of(self, ask: Ask, left: int) -> list[CheckedImage]:
         """The request's images, checked one by one within `left` pixels together."""
@@ -274,7 +279,7 @@ class Gateway:
                 exchanges.append((question, info.result.answer))
         return exchanges
 
-    async def _stored(self, session: Session) -> list[bytes]:
+    async def _stored(self, session: Session, param: str) -> list[bytes]:
         images = []
         for sha in session.images:
             data = await self._images.get(sha)
@@ -282,7 +287,7 @@ class Gateway:
                 raise ApiError(
                     410,
                     "the session's images have expired; start a new session with them",
-                    param="session_id",
+                    param=param,
                     reason="invalid",
                 )
             images.append(data)
@@ -333,7 +338,7 @@ def _whole(seconds: float) -> int:
     return max(1, min(300, math.ceil(seconds)))
 
 
-def _busy(running: str | None) -> ApiError:
+def _busy(running: str | None, param: str) -> ApiError:
     """A follow-up while the session's last question (the run `running`, or one asked at
     the same moment) is still being answered."""
     which = f"the session's last question (run {running})" if running else "another question"
@@ -341,7 +346,7 @@ def _busy(running: str | None) -> ApiError:
         409,
         f"{which} is still being answered in this session; ask the follow-up once it has "
         "its answer, or start a new session",
-        param="session_id",
+        param=param,
         reason="session_busy",
     )
 

@@ -121,8 +121,10 @@ class RunResponse:
         return MessageItem(id=self.message_id, status=status, content=[OutputText(text=text)])
 
     def output(self, steps: list[str] | None) -> list[OutputItem]:
-        """The finished run's items: its steps (when read), then its answer (if any)."""
-        items: list[OutputItem] = [self.reasoning(steps)] if steps else []
+        """The finished run's items: its steps (a reasoning item, once it started), then
+        its answer (if any)."""
+        started = self.info.started_at is not None  # as the stream has it: once started
+        items: list[OutputItem] = [self.reasoning(steps or [])] if started else []
         result = self.info.result
         if result is not None and result.answer:
             items.append(self.message())
@@ -171,6 +173,11 @@ class EventLog:
         self._next = 0
         self._after = starting_after
 
+    @property
+    def last(self) -> int:
+        """The number of the last event made (-1 before the first)."""
+        return self._next - 1
+
     def __call__(self, type: str, **fields: Any) -> bytes | None:
         number = self._next
         self._next += 1
@@ -178,6 +185,12 @@ class EventLog:
             return None
         body = {"type": type, "sequence_number": number, **fields}
         return sse.frame(type, body)
+
+    def error(self, message: str) -> bytes:
+        """A stream's last event when it is cut off: numbered as the event before it, so
+        that resuming after it misses none of the response's own."""
+        body = {"type": "error", "sequence_number": max(self.last, 0), "code": "server_error"}
+        return sse.frame("error", body | {"message": message, "param": None})
 
 
 def _usage(result: RunResult) -> ResponseUsage:

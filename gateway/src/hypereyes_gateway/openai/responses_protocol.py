@@ -98,7 +98,8 @@ class ResponseRequest(BaseModel):
 
     model: str
     input: Annotated[list[InputMessage], Field(min_length=1)]
-    """A string is one user message."""
+    """A string is one user message; `reasoning` items (a previous output sent back) are
+    skipped."""
     instructions: str | None = None
     """Read and not passed on, as a chat's system message: the policy keeps the system
     prompt it was trained with."""
@@ -119,7 +120,11 @@ class ResponseRequest(BaseModel):
     @field_validator("input", mode="before")
     @classmethod
     def _question_alone(cls, value: Any) -> Any:
-        return [{"role": "user", "content": value}] if isinstance(value, str) else value
+        if isinstance(value, str):
+            return [{"role": "user", "content": value}]
+        if isinstance(value, list):  # a previous output sent back: its steps are not input
+            return [v for v in value if not (isinstance(v, dict) and v.get("type") == "reasoning")]
+        return value
 
     def messages(self) -> list[RequestMessage]:
         return [message.as_chat() for message in self.input]

@@ -5,6 +5,7 @@ true` answers at once with the run queued behind it; `GET /v1/responses/{id}` re
 `previous_response_id` continuing the run's session."""
 
 import asyncio
+import contextlib
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
@@ -149,10 +150,14 @@ async def input_items(
     info = await _info(gateway, key_id, response_id)
     base = str(request.base_url).rstrip("/")
     images = [
-        {"type": "input_image", "image_url": f"{base}/v1/runs/{info.id}/images/img_{n}"}
+        {
+            "type": "input_image",
+            "image_url": f"{base}/v1/runs/{info.id}/images/img_{n}",
+            "detail": "auto",
+        }
         for n in range(len(info.request.images))
     ]
-    text = {"type": "input_text", "text": await gateway.question(key_id, info)}
+    text = {"type": "input_text", "text": gateway.question(info)}
     item_id = "msg_in_" + info.id.removeprefix("run_")
     item: dict[str, Any] = {"id": item_id, "type": "message", "role": "user"}
     item |= {"status": "completed", "content": [text, *images]}
@@ -208,51 +213,58 @@ async def _stream(
     gateway: Gateway, key_id: str, run_id: str, model: str, starting_after: int = -1
 ) -> AsyncIterator[bytes]:
     log = EventLog(starting_after)
-    view = RunResponse(await gateway.info(key_id, run_id), model)
-    item, index = view.reasoning_id, 0
-    frames = [log("response.created", response=_dump(view.object(status="queued")))]
-    started, found = False, list[str]()
     try:
-        async for event in sse.with_keepalive(gateway.events(key_id, run_id)):
-            if isinstance(event, bytes):
-                yield event
-                continue
-            if isinstance(event.data, RunStarted) and not started:
-                started = True
-                frames.append(
-                    log("response.in_progress", response=_dump(view.object(status="in_progress")))
-                )
-                reasoning = _dump(view.reasoning([], done=False))
-                frames.append(log("response.output_item.added", output_index=0, item=reasoning))
-            text = steps.describe(event)
-            if text and started:
-                frames += _step(log, item, len(found), text)
-                found.append(text)
-            for frame in frames:
-                if frame is not None:
-                    yield frame
-            frames = []
-        view = RunResponse(await gateway.info(key_id, run_id), model)
+        async for frame in _events(log, gateway, key_id, run_id, model):
+            if frame is not None:
+                yield frame
     except (TooSlow, RedisError, ApiError) as exc:  # begun: the error is its last event
-        frame = log("error", code="server_error", message=cut_off(run_id, exc), param=None)
-        if frame is not None:
-            yield frame
-        return
-    await gateway.release(key_id, run_id)
+        yield log.error(cut_off_response(run_id, log.last, exc))
+
+
+async def _events(
+    log: EventLog, gateway: Gateway, key_id: str, run_id: str, model: str
+) -> AsyncIterator[bytes | None]:
+    """The response's events in order, each numbered as it is made (`log`)."""
+    view = RunResponse(await gateway.info(key_id, run_id), model)
+    yield log("response.created", response=_dump(view.object(status="queued")))
+    started, found = False, list[str]()
+    async for event in sse.with_keepalive(gateway.events(key_id, run_id)):
+        if isinstance(event, bytes):
+            yield event
+            continue
+        if isinstance(event.data, RunStarted) and not started:
+            started = True
+            yield log("response.in_progress", response=_dump(view.object(status="in_progress")))
+            reasoning = _dump(view.reasoning([], done=False))
+            yield log("response.output_item.added", output_index=0, item=reasoning)
+        text = steps.describe(event)
+        if text and started:
+            for frame in _step(log, view.reasoning_id, len(found), text):
+                yield frame
+            found.append(text)
+    view = RunResponse(await gateway.info(key_id, run_id), model)
+    with contextlib.suppress(RedisError):  # the key's slot is freed by its next run anyway
+        await gateway.release(key_id, run_id)
+    index = 0
     if started:
-        reasoning = _dump(view.reasoning(found))
-        frames.append(log("response.output_item.done", output_index=0, item=reasoning))
+        yield log("response.output_item.done", output_index=0, item=_dump(view.reasoning(found)))
         index = 1
     text, _ = view.answer()
     if text:
-        frames += _answer(log, view, index, text)
-    status = view.status()
-    frames.append(
-        log(FINAL_EVENTS.get(status, "response.completed"), response=_dump(view.object(found)))
-    )
-    for frame in frames:
-        if frame is not None:
+        for frame in _answer(log, view, index, text):
             yield frame
+    final = FINAL_EVENTS.get(view.status(), "response.completed")
+    yield log(final, response=_dump(view.object(found)))
+
+
+def cut_off_response(run_id: str, last: int, exc: Exception) -> str:
+    if isinstance(exc, ApiError):  # the run is gone: nothing to resume
+        return exc.message
+    response_id = "resp_" + run_id.removeprefix("run_")
+    return (
+        f"{cut_off(run_id, exc).split(';')[0]}; the response goes on: resume with "
+        f"GET /v1/responses/{response_id}?stream=true&starting_after={last}"
+    )
 
 
 def _step(log: EventLog, item: str, number: int, text: str) -> list[bytes | None]:

@@ -18,6 +18,8 @@ from hypereyes_orchestrator.client import TooSlow
 from hypereyes_orchestrator.events import EventId, RunFinished
 
 router = APIRouter(prefix="/v1/runs", tags=["runs"])
+LISTED_CHARS = 300
+"""Of a question, what the list shows."""
 IMAGE_CACHE = "private, max-age=86400, immutable"
 """A run's image never changes: the browser may keep it, for its own key only."""
 
@@ -29,13 +31,13 @@ async def recent(
     """The key's most recent runs (the last 100 at most, while the store keeps them),
     newest first."""
     runs = []
-    for asked, info in await gateway.recent(key_id, limit):
+    for info in await gateway.recent(key_id, limit):
         result = info.result
         runs.append(
             RunListItem(
                 id=info.id,
                 status=info.status,
-                question=asked.question,
+                question=gateway.question(info)[:LISTED_CHARS],
                 session_id=info.request.metadata.get("session_id"),
                 created_at=info.created_at,
                 finished_at=info.finished_at,
@@ -67,7 +69,7 @@ async def run(
             "content": {"image/png": {}, "image/jpeg": {}, "image/webp": {}},
             "description": "The image: an input as it was sent, a crop as a PNG.",
         },
-        **errors(401, 404, 422),
+        **errors(401, 404, 422, 503),
     },
 )
 async def image(

@@ -39,13 +39,24 @@ async function problem(response) {
 }
 
 class CutOff extends Error {}
+class Dropped extends Error {} // the connection failed (a fetch or a read), not the drawing
 
 // Server-Sent Events from a fetch response: {type, id, data} for each event.
 async function* events(response) {
   const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
+  try {
+    yield* frames(reader);
+  } finally {
+    reader.cancel().catch(() => {}); // a run left for another: its connection is closed
+  }
+}
+
+async function* frames(reader) {
   let buffer = "";
   for (;;) {
-    const { value, done } = await reader.read();
+    const { value, done } = await reader.read().catch((error) => {
+      throw new Dropped(error.message);
+    });
     if (done) return;
     buffer += value;
     let end;
@@ -69,9 +80,10 @@ async function* events(response) {
 
 // ---------------------------------------------------------------- following a run
 
-function newRun(id) {
+function newRun(id, stop = new AbortController()) {
   run?.stop.abort();
-  run = { id, last: null, seen: new Set(), stop: new AbortController(), turns: new Map(), cached: null, ended: false };
+  forgetImages();
+  run = { id, last: null, seen: new Set(), stop, turns: new Map(), cached: null, ended: false };
   history.replaceState(null, "", `#run=${encodeURIComponent(id)}`);
   for (const part of ["error", "answer", "cost"]) $(part).hidden = true;
   $("turns").replaceChildren();
@@ -111,6 +123,8 @@ async function follow(current, response = null) {
         response = await api(`/v1/runs/${encodeURIComponent(current.id)}/events`, {
           headers,
           signal: current.stop.signal,
+        }).catch((error) => {
+          throw new Dropped(error.message);
         });
       }
       if (response.ok && (await read(current, response))) return;
@@ -121,7 +135,7 @@ async function follow(current, response = null) {
       }
     } catch (error) {
       if (current.stop.signal.aborted) return;
-      if (!(error instanceof CutOff || error instanceof TypeError)) throw error;
+      if (!(error instanceof CutOff || error instanceof Dropped)) throw error;
     }
     if (current !== run) return;
     response = null;
@@ -157,14 +171,15 @@ async function ask(submit) {
   init.headers.Accept = "text/event-stream";
   busy(true);
   status("asking…");
+  const stop = new AbortController();
   try {
-    const response = await api("/v1/ask", { method: "POST", ...init });
+    const response = await api("/v1/ask", { method: "POST", ...init, signal: stop.signal });
     if (!response.ok) return failed(await problem(response));
-    const current = newRun(response.headers.get("X-Run-Id"));
+    const current = newRun(response.headers.get("X-Run-Id"), stop);
     unpick(); // the image is the session's now: a follow-up asks about it again
     await follow(current, response);
   } catch (error) {
-    failed(`The gateway can't be reached (${error.message}).`);
+    if (!stop.signal.aborted) failed(`The gateway can't be reached (${error.message}).`);
   } finally {
     busy(false);
     recent();
@@ -311,7 +326,7 @@ function toolStarted(data) {
 function figure(imageId, regions) {
   const frame = el("div", { class: "frame" }, image(imageId, "source", `${imageId}, with the regions grounded`));
   regions.forEach((region, index) => {
-    if (!region.box) return;
+    if (!region.box || region.error) return; // not cut: its crop says why
     const [x1, y1, x2, y2] = region.box;
     const style = {
       "--colour": COLOURS[index % COLOURS.length],
@@ -395,23 +410,33 @@ function finished(data) {
 
 // ---------------------------------------------------------------- images of a run
 
-const images = new Map(); // "run/img_N" → the object URL of its bytes, once fetched
+let images = new Map(); // the run on screen's: img_N → the object URL of its bytes, once fetched
 
 function image(imageId, kind, alt) {
   const node = el("img", { class: kind, alt, "data-image-id": imageId });
-  const key = `${run.id}/${imageId}`;
-  if (!images.has(key)) images.set(key, fetchImage(run.id, imageId));
-  images.get(key).then((url) => {
+  if (!images.has(imageId)) images.set(imageId, fetchImage(run, imageId));
+  images.get(imageId).then((url) => {
     if (url) node.src = url;
     else node.replaceWith(el("p", { class: "failed" }, `${imageId} can't be shown (expired?)`));
   });
   return node;
 }
 
-async function fetchImage(runId, imageId) {
-  const response = await api(`/v1/runs/${encodeURIComponent(runId)}/images/${imageId}`);
-  if (!response.ok) return null;
-  return URL.createObjectURL(await response.blob());
+async function fetchImage(current, imageId) {
+  const path = `/v1/runs/${encodeURIComponent(current.id)}/images/${imageId}`;
+  try {
+    const response = await api(path, { signal: current.stop.signal });
+    return response.ok ? URL.createObjectURL(await response.blob()) : null;
+  } catch {
+    return null; // the run left the screen, or the connection failed
+  }
+}
+
+// A new run on screen: the last one's images are let go.
+function forgetImages() {
+  const left = images;
+  images = new Map();
+  for (const url of left.values()) url.then((u) => u && URL.revokeObjectURL(u));
 }
 
 // ---------------------------------------------------------------- the page around it

@@ -21,7 +21,7 @@ from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import RunInfo, RunOptions, RunRequest, RunResult
 from hypereyes_orchestrator.events import RunEvent, is_event_id
 from hypereyes_orchestrator.follow import EventHub, TooSlow
-from hypereyes_orchestrator.images import ImageNotFound, RunImage, run_image
+from hypereyes_orchestrator.images import ImageNotFound, ImagesBusy, Recutter, RunImage, run_image
 from hypereyes_orchestrator.store import (
     RUN_ID,
     RUN_TTL_S,
@@ -35,6 +35,7 @@ __all__ = [
     "Backlog",
     "Cancelled",
     "ImageNotFound",
+    "ImagesBusy",
     "OrchestratorClient",
     "RunImage",
     "RunNotFound",
@@ -48,6 +49,7 @@ class OrchestratorClient:
         self._store = RunStore(redis, ttl_s=ttl_s)
         self._images = ImageStore(redis, ttl_s=ttl_s)
         self._hub = EventHub(self._store)
+        self._recutter = Recutter()
 
     async def aclose(self) -> None:
         """Stop following (the event reader gives its connection back); the Redis client
@@ -106,8 +108,9 @@ class OrchestratorClient:
 
     async def image(self, run_id: str, image_id: str) -> RunImage:
         """One of the run's images (`img_N`): an input as stored, or a crop as a PNG, cut
-        again from its box. Raises RunNotFound, or ImageNotFound (with why)."""
-        return await run_image(self._store, self._images, run_id, image_id)
+        again from its box (a few at a time; the newest kept). Raises RunNotFound,
+        ImageNotFound (with why), or ImagesBusy (retry)."""
+        return await run_image(self._store, self._images, self._recutter, run_id, image_id)
 
     async def cancel(self, run_id: str) -> RunInfo:
         """Cancel a run: a queued one ends now, a running one within a heartbeat (its

@@ -9,6 +9,7 @@ model's clamped to [0, 1], which cuts the same pixels.
 import asyncio
 import io
 import re
+from collections import OrderedDict
 from dataclasses import dataclass
 
 from opentelemetry import trace
@@ -25,6 +26,52 @@ _MEDIA_TYPES |= {"GIF": "image/gif", "BMP": "image/bmp"}
 
 
 _tracer = trace.get_tracer(__name__)
+
+
+class ImagesBusy(Exception):
+    """As many crops as the process allows are being cut again, and as many wait: retry."""
+
+
+class Recutter:
+    """Cuts crops again, a few at a time (each decodes its whole input: up to 40 M pixels),
+    a bounded number waiting, and keeps the newest PNGs up to `cache_bytes`."""
+
+    def __init__(self, *, at_once: int = 2, waiting: int = 32, cache_bytes: int = 32 << 20):
+        self._slots = asyncio.Semaphore(at_once)
+        self._waiting = 0
+        self._max_waiting = waiting
+        self._cache: OrderedDict[tuple[str, str], bytes] = OrderedDict()
+        self._cache_bytes = cache_bytes
+        self._cached = 0
+
+    async def png(
+        self, key: tuple[str, str], data: bytes, crops: list[str], cuts: dict[str, "_Cut"]
+    ) -> bytes:
+        if self._waiting >= self._max_waiting:
+            raise ImagesBusy(f"{self._waiting} crops are waiting to be cut again; retry")
+        self._waiting += 1
+        try:
+            async with self._slots:
+                png = await asyncio.to_thread(_recut, data, crops, cuts)
+        finally:
+            self._waiting -= 1
+        self._keep(key, png)
+        return png
+
+    def cached(self, key: tuple[str, str]) -> bytes | None:
+        found = self._cache.get(key)
+        if found is not None:
+            self._cache.move_to_end(key)
+        return found
+
+    def _keep(self, key: tuple[str, str], png: bytes) -> None:
+        if len(png) > self._cache_bytes or key in self._cache:
+            return
+        self._cache[key] = png
+        self._cached += len(png)
+        while self._cached > self._cache_bytes:
+            _, dropped = self._cache.popitem(last=False)
+            self._cached -= len(dropped)
 
 
 class ImageNotFound(LookupError):
@@ -45,9 +92,11 @@ class _Cut:
     box: list[float]
 
 
-async def run_image(store: RunStore, images: ImageStore, run_id: str, image_id: str) -> RunImage:
+async def run_image(
+    store: RunStore, images: ImageStore, recutter: Recutter, run_id: str, image_id: str
+) -> RunImage:
     """`image_id` of the run: raises RunNotFound for no such run, ImageNotFound for no such
-    image."""
+    image, ImagesBusy when too many crops are being cut again."""
     match = IMAGE_ID.match(image_id)
     if match is None:
         raise ImageNotFound(f"{image_id!r} is not an image id such as img_0")
@@ -56,6 +105,9 @@ async def run_image(store: RunStore, images: ImageStore, run_id: str, image_id: 
     if number < len(inputs):
         data = await _input(images, inputs[number], image_id)
         return RunImage(data, _media_type(data))
+    cached = recutter.cached((run_id, image_id))
+    if cached is not None:
+        return RunImage(cached, "image/png", crop=True)
     cuts = await _cuts(store, run_id)
     if image_id not in cuts:
         raise ImageNotFound(f"the run has no image {image_id} (yet)")
@@ -67,7 +119,7 @@ async def run_image(store: RunStore, images: ImageStore, run_id: str, image_id: 
     attributes: dict[str, str | int] = {"run.id": run_id, "image.id": image_id}
     attributes["image.crops"] = len(chain) - 1  # cuts from the input down to this one
     with _tracer.start_as_current_span("recut crop", attributes=attributes):
-        png = await asyncio.to_thread(_recut, data, chain[1:], cuts)
+        png = await recutter.png((run_id, image_id), data, chain[1:], cuts)
     return RunImage(png, "image/png", crop=True)
 
 
@@ -111,9 +163,9 @@ def _recut(data: bytes, crops: list[str], cuts: dict[str, _Cut]) -> bytes:
         image = crop_source(decode_image(data).image)
         for image_id in crops:
             image = crop_box(image, cuts[image_id].box)
-    except ImageError as exc:
+        return encode_png(image)
+    except (ImageError, OSError, ValueError) as exc:
         raise ImageNotFound(f"{crops[-1]} can't be cut again: {exc}") from None
-    return encode_png(image)
 
 
 def _media_type(data: bytes) -> str:

@@ -17,7 +17,9 @@ class SimSettings(ServiceSettings):
         "heuristic", description="`heuristic` (model-free, real fan-out) or `script`."
     )
     SIM_SCRIPT: Path | None = Field(
-        None, description="JSONL of `{question, turns}` replayed by the `script` policy."
+        None,
+        description="JSONL of `{question, turns}` replayed for its questions (the `script` "
+        "policy: only those; beside `heuristic`: the heuristic answers the others).",
     )
     SIM_SERVED_MODEL: str = Field(
         "hypereyes-policy-sim", description="The model id it serves (ask for it as POLICY_MODEL)."

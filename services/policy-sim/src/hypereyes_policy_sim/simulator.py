@@ -76,10 +76,10 @@ def cut(text: str, request: VLLMChatRequest) -> tuple[str, FinishReason]:
 
 
 def make_policy(settings: SimSettings) -> Policy:
-    if settings.SIM_POLICY == "script":
-        assert settings.SIM_SCRIPT is not None
-        return ScriptPolicy(settings.SIM_SCRIPT)
-    return HeuristicPolicy()
+    if settings.SIM_SCRIPT is None:
+        return HeuristicPolicy()
+    otherwise = HeuristicPolicy() if settings.SIM_POLICY == "heuristic" else None
+    return ScriptPolicy(settings.SIM_SCRIPT, otherwise)
 
 
 class Simulator:

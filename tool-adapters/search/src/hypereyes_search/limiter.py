@@ -304,6 +304,10 @@ class InflightLimiter:
         metrics.LEASES_PUT_BACK.inc(len(still))
         with contextlib.suppress(Exception):  # the next renewal tries again
             await self._put_back_script(keys=[self._key], args=[int(self._ttl_s * 1000), *still])
+            # A lease released while it was being put back would hold a slot for nothing.
+            released = [lease for lease in still if lease not in self._held]
+            if released:
+                await self._redis.zrem(self._key, *released)
 
     async def aclose(self) -> None:
         """Stop renewing and give back every lease still held."""

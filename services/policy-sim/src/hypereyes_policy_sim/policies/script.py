@@ -2,7 +2,9 @@
 
 Each line: `{"question": "...", "turns": ["<reason>…</reason><tool_call>…</tool_call>", …]}`.
 The question is the text of the first user message; the turn played is the one after the
-assistant turns already in the conversation.
+assistant turns already in the conversation. A question the script doesn't have is a 400,
+or, beside the heuristic policy (`SIM_POLICY=heuristic` with `SIM_SCRIPT`), the
+heuristic's.
 """
 
 import json
@@ -11,7 +13,7 @@ from pathlib import Path
 from pydantic import BaseModel, ValidationError
 
 from hypereyes.openai_chat import VLLMChatRequest
-from hypereyes_policy_sim.policies import PolicyError
+from hypereyes_policy_sim.policies import Policy, PolicyError
 
 
 class ScriptLine(BaseModel):
@@ -20,7 +22,9 @@ class ScriptLine(BaseModel):
 
 
 class ScriptPolicy:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, otherwise: Policy | None = None) -> None:
+        """`otherwise`: the policy for questions the script doesn't have (else a 400)."""
+        self._otherwise = otherwise
         self._turns: dict[str, list[str]] = {}
         for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
             if not line.strip():
@@ -37,6 +41,8 @@ class ScriptPolicy:
         user = next((m for m in request.messages if m.role == "user"), None)
         question = user.text().strip() if user else ""
         turns = self._turns.get(question)
+        if turns is None and self._otherwise is not None:
+            return self._otherwise.next_turn(request)
         if turns is None:
             raise PolicyError(f"the script has no question {question[:80]!r}")
         played = sum(m.role == "assistant" for m in request.messages)
