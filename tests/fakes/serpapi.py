@@ -165,10 +165,10 @@ STATS = Stats()
 
 
 def reset_state() -> None:
+    """The defaults and zeroed stats; searches still in flight stay counted until they end."""
     CONFIG.clear()
     CONFIG.update(copy.deepcopy(DEFAULT_CONFIG))
     STATS.reset()
-    _Flight.open.clear()
 
 
 # --------------------------------------------------------------------------- helpers
