@@ -21,7 +21,13 @@ from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
 from hypereyes_gateway.openai import responses_protocol as protocol
 from hypereyes_gateway.openai.conversation import conversation
 from hypereyes_gateway.openai.responses import Asked, EventLog, RunResponse, run_id_of
-from hypereyes_gateway.openai.served import check_model, cut_off, ignored_header, run_options
+from hypereyes_gateway.openai.served import (
+    check_model,
+    cut_off,
+    ignored_header,
+    run_options,
+    step_texts,
+)
 from hypereyes_gateway.openapi import event_stream, openai_errors
 from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
@@ -84,7 +90,7 @@ async def create(
         return RunResponse(await gateway.info(key_id, run_id), model).object()
     try:
         async with asyncio.timeout(options.timeout_s + QUEUE_GRACE_S):
-            found = await _steps(gateway, key_id, run_id)
+            found = await step_texts(gateway, key_id, run_id)
     except TimeoutError:
         raise ApiError(504, f"the run has not finished (run {run_id})") from None
     await gateway.release(key_id, run_id)
@@ -118,7 +124,7 @@ async def retrieve(
         return EventSourceResponse(_stream(gateway, key_id, run_id, model, starting_after))
     if info.result is None:
         return RunResponse(info, model).object()
-    return RunResponse(info, model).object(await _steps(gateway, key_id, run_id))
+    return RunResponse(info, model).object(await step_texts(gateway, key_id, run_id))
 
 
 @router.post(
@@ -164,14 +170,19 @@ async def input_items(
     return protocol.InputItemList(data=[item], first_id=item_id, last_id=item_id)
 
 
-async def _info(gateway: Gateway, key_id: str, response_id: str) -> RunInfo:
+async def _info(
+    gateway: Gateway, key_id: str, response_id: str, *, param: str | None = None, to: str = ""
+) -> RunInfo:
+    """The key's response `response_id`, else a 404 that names it (`to`: what for)."""
     try:
         return await gateway.info(key_id, run_id_of(response_id))
     except ApiError as exc:
         if exc.status != 404:
             raise
         raise ApiError(
-            404, f"no response {response_id[:100]!r} (unknown, expired, or another key's)"
+            404,
+            f"no response {response_id[:100]!r}{to} (unknown, expired, or another key's)",
+            param=param,
         ) from None
 
 
@@ -179,16 +190,7 @@ async def _session_of(gateway: Gateway, key_id: str, previous: str | None) -> st
     """The session a follow-up continues: its previous response's."""
     if previous is None:
         return None
-    try:
-        info = await gateway.info(key_id, run_id_of(previous))
-    except ApiError as exc:
-        if exc.status != 404:
-            raise
-        raise ApiError(
-            404,
-            f"no response {previous[:100]!r} to continue (unknown, expired, or another key's)",
-            param="previous_response_id",
-        ) from None
+    info = await _info(gateway, key_id, previous, param="previous_response_id", to=" to continue")
     session_id = info.request.metadata.get("session_id")
     if session_id is None:
         raise ApiError(
@@ -197,16 +199,6 @@ async def _session_of(gateway: Gateway, key_id: str, previous: str | None) -> st
             param="previous_response_id",
         )
     return session_id
-
-
-async def _steps(gateway: Gateway, key_id: str, run_id: str) -> list[str]:
-    """Follow the run to its end: its search steps, as the reasoning's summary parts."""
-    found: list[str] = []
-    async for event in gateway.events(key_id, run_id):
-        text = steps.describe(event)
-        if text:
-            found.append(text)
-    return found
 
 
 async def _stream(

@@ -17,7 +17,13 @@ from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
 from hypereyes_gateway.openai.completion import RunCompletion, finished
 from hypereyes_gateway.openai.conversation import conversation
 from hypereyes_gateway.openai.protocol import ChatRequest, Chunk, Completion
-from hypereyes_gateway.openai.served import check_model, cut_off, ignored_header, run_options
+from hypereyes_gateway.openai.served import (
+    check_model,
+    cut_off,
+    ignored_header,
+    run_options,
+    step_texts,
+)
 from hypereyes_gateway.openapi import event_stream, openai_errors
 from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
@@ -80,11 +86,7 @@ async def completions(
 
 
 async def _collect(gateway: Gateway, key_id: str, run_id: str) -> tuple[RunInfo, str]:
-    reasoning = []
-    async for event in gateway.events(key_id, run_id):
-        text = steps.describe(event)
-        if text:
-            reasoning.append(text)
+    reasoning = await step_texts(gateway, key_id, run_id)
     await gateway.release(key_id, run_id)
     return await gateway.info(key_id, run_id), "".join(reasoning)
 

@@ -4,7 +4,9 @@ header (and the debug log), and a stream cut off says how to read the run on."""
 
 import logging
 
+from hypereyes_gateway import steps
 from hypereyes_gateway.errors import ApiError
+from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openai.protocol import ChatRun
 from hypereyes_orchestrator.api import RunOptions, RunResult
 from hypereyes_orchestrator.client import TooSlow
@@ -49,3 +51,13 @@ def cut_off(run_id: str, exc: Exception) -> str:
         return exc.message
     why = "read too slowly" if isinstance(exc, TooSlow) else "lost the service's store"
     return f"the stream {why}; the run goes on: read it at /v1/runs/{run_id}"
+
+
+async def step_texts(gateway: Gateway, key_id: str, run_id: str) -> list[str]:
+    """Follow the run to its end: its search steps, as a person reads them."""
+    found: list[str] = []
+    async for event in gateway.events(key_id, run_id):
+        text = steps.describe(event)
+        if text:
+            found.append(text)
+    return found
