@@ -64,6 +64,10 @@ async def test_a_client_waiting_on_a_run_whose_record_is_lost_is_told_to_ask_aga
                 event, _, data = await anext(events)
                 assert event == "run.queued"
                 run_id = json.loads(data)["id"]
+                # The stream waits on live events (its catch-up from the record is behind it:
+                # a crash during that read is a store failure, resumable, not a lost run).
+                while event != "model.output":
+                    event, _, data = await anext(events)
                 await eventually(lambda: running(server.url, 2), timeout_s=20, what="2 runs")
 
                 server.kill()  # the machine crashed; Redis comes back with nothing

@@ -22,14 +22,14 @@ import contextlib
 import enum
 import logging
 from collections import deque
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from prometheus_client import Counter, Gauge
 from redis.asyncio import Redis
 from redis.asyncio.client import PubSub
-from redis.exceptions import RedisError
+from redis.exceptions import ConnectionError, RedisError
 
 from hypereyes.redis_client import pubsub_node
 from hypereyes_orchestrator.api import FINAL_STATUSES
@@ -205,7 +205,7 @@ class EventHub:
         try:
             async with self._lock:
                 pubsub = await self._connect()
-                await pubsub.subscribe(name)
+                await _reconnecting_as_redis_error(pubsub.subscribe(name))
                 await self._barrier(pubsub, channel.subscribed.set)
         except BaseException:
             if self._channels.get(name) is channel:
@@ -315,6 +315,16 @@ class EventHub:
             return
         for follower in list(channel.followers):
             _offer(follower, event)
+
+
+async def _reconnecting_as_redis_error(command: Awaitable[Any]) -> Any:
+    """`command` on the pub/sub connection, which the reader may be reconnecting at the
+    same moment (Redis restarted): redis-py then has two coroutines read the new socket,
+    and the second gets a RuntimeError. To its caller that is Redis failing, as it is."""
+    try:
+        return await command
+    except RuntimeError as exc:
+        raise ConnectionError(f"the pub/sub connection is reconnecting ({exc})") from exc
 
 
 async def _as_message(response: Any) -> Any:
