@@ -2,7 +2,7 @@
 # adapter, a policy server, Redis, and Prometheus, Grafana, the OpenTelemetry collector
 # and Jaeger to watch them.
 #
-#   cp .env.example .env        # then set HYPEREYES_API_KEYS and GRAFANA_ADMIN_PASSWORD
+#   cp .env.example .env        # then set the four secrets it marks required
 #   docker compose up -d --wait
 #
 # The policy server comes from a profile (COMPOSE_PROFILES in .env, `sim` there):
@@ -12,10 +12,13 @@
 #            docker compose --profile gpu up -d --wait
 #        (a --profile flag replaces COMPOSE_PROFILES; set both variables in .env to keep it)
 #
-# Published ports bind to BIND_ADDRESS (127.0.0.1: this machine only): gateway 8080,
-# search adapter 8090, vLLM 8000, Prometheus 9090, Grafana 3000, Jaeger 16686, OTLP
-# 4317/4318. Redis, policy-sim and the workers' /metrics (8091) stay on the compose network.
-# No secret is written here: every one comes from the environment (.env).
+# What faces the outside binds to BIND_ADDRESS (127.0.0.1: this machine only; 0.0.0.0 to
+# serve others): the gateway (8080) and the search adapter's public listener (8089, signed
+# image links for SerpAPI, nothing else). The operator's tools bind to 127.0.0.1 always:
+# Prometheus 9090, Grafana 3000, Jaeger 16686, OTLP 4317/4318. Redis (ACL user and
+# password), the adapter's search API (8090), policy-sim and vLLM (8000, the service
+# token) and the workers' /metrics (8091) stay on the compose network
+# (docs/security.md). No secret is written here: every one comes from .env.
 name: hypereyes
 
 x-python-service: &python-service
@@ -30,13 +33,17 @@ services:
   redis:
     image: redis:7.4
     # Runs, checkpoints and the search cache live here: every write in the append-only
-    # file on a volume, fsynced each second (a crash loses at most about a second).
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--save", "60 1000"]
+    # file on a volume, fsynced each second (a crash loses at most about a second). Only
+    # the ACL user `hypereyes` gets in, with REDIS_PASSWORD (deploy/redis/start.sh).
+    entrypoint: ["sh", "/deploy/redis/start.sh"]
+    environment:
+      REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}
     restart: unless-stopped
     volumes:
+      - ./deploy/redis:/deploy/redis:ro
       - redis-data:/data
     healthcheck:
-      test: ["CMD", "redis-cli", "ping"]
+      test: ["CMD-SHELL", "REDISCLI_AUTH=\"$$REDIS_PASSWORD\" redis-cli --user hypereyes ping | grep -q PONG"]
       interval: 5s
       timeout: 3s
       retries: 10
@@ -56,7 +63,7 @@ services:
         MODULE: hypereyes_gateway
         PORT: "8080"
     environment:
-      REDIS_URL: redis://redis:6379/0
+      REDIS_URL: redis://hypereyes:${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}@redis:6379/0
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4318
       LOG_LEVEL: ${LOG_LEVEL:-info}
       # sha256 hex digests of the accepted keys: printf %s "$KEY" | sha256sum
@@ -96,12 +103,14 @@ services:
         MODULE: hypereyes_orchestrator
         PORT: "8091"
     environment:
-      REDIS_URL: redis://redis:6379/0
+      REDIS_URL: redis://hypereyes:${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}@redis:6379/0
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4318
       LOG_LEVEL: ${LOG_LEVEL:-info}
       POLICY_URL: ${POLICY_URL:-http://policy-sim:8000/v1}
       POLICY_MODEL: ${POLICY_MODEL:-hypereyes-policy-sim}
       SEARCH_URL: http://search-adapter:8090
+      # Sent to the search adapter and the policy server, which require it.
+      HYPEREYES_SERVICE_TOKEN: ${HYPEREYES_SERVICE_TOKEN:?set HYPEREYES_SERVICE_TOKEN in .env (see .env.example)}
       ORCH_CONCURRENCY: ${ORCH_CONCURRENCY:-32}
     # /healthz, /readyz and /metrics; not published (several replicas), Prometheus finds
     # each replica by DNS and scrapes it here.
@@ -148,16 +157,22 @@ services:
         PORT: "8090"
         EXTRAS: server
     environment:
-      REDIS_URL: redis://redis:6379/0
+      REDIS_URL: redis://hypereyes:${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}@redis:6379/0
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4318
       LOG_LEVEL: ${LOG_LEVEL:-info}
       SEARCH_CACHE_MODE: ${SEARCH_CACHE_MODE:-normal}
+      # Required of every caller of /v1/search.
+      HYPEREYES_SERVICE_TOKEN: ${HYPEREYES_SERVICE_TOKEN:?set HYPEREYES_SERVICE_TOKEN in .env (see .env.example)}
       # Unset (the local demo corpus) unless .env sets them; an empty value would be refused.
       SERPAPI_API_KEY:
       SEARCH_URL_SIGNING_KEY:
       PUBLIC_BASE_URL:
+    # The search API (8090) stays on the compose network; published is only the public
+    # listener: signed image links, for SerpAPI to fetch (PUBLIC_BASE_URL names it).
+    expose:
+      - "8090"
     ports:
-      - ${BIND_ADDRESS:-127.0.0.1}:8090:8090
+      - ${BIND_ADDRESS:-127.0.0.1}:8089:8089
     healthcheck:
       <<: *python-healthcheck
       test:
@@ -192,6 +207,8 @@ services:
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4318
       # Serves the model name the orchestrator asks for.
       SIM_SERVED_MODEL: ${POLICY_MODEL:-hypereyes-policy-sim}
+      # Required of every caller, as vLLM's --api-key.
+      HYPEREYES_SERVICE_TOKEN: ${HYPEREYES_SERVICE_TOKEN:?set HYPEREYES_SERVICE_TOKEN in .env (see .env.example)}
     expose:
       - "8000"
     healthcheck:
@@ -224,11 +241,14 @@ services:
       OTEL_EXPORTER_OTLP_TRACES_INSECURE: "true"
       OTEL_SERVICE_NAME: vllm
       HF_TOKEN:
+      # serve.sh passes it as --api-key: the OpenAI API needs it (vLLM leaves its other
+      # routes open, so vLLM is not published).
+      HYPEREYES_SERVICE_TOKEN: ${HYPEREYES_SERVICE_TOKEN:?set HYPEREYES_SERVICE_TOKEN in .env (see .env.example)}
     volumes:
       - ./deploy/vllm:/deploy/vllm:ro
       - huggingface-cache:/root/.cache/huggingface
-    ports:
-      - ${BIND_ADDRESS:-127.0.0.1}:8000:8000
+    expose:
+      - "8000"
     # PyTorch's tensor-parallel workers share memory through /dev/shm.
     shm_size: 16gb
     healthcheck:
@@ -268,7 +288,7 @@ services:
       - ./deploy/prometheus:/etc/prometheus:ro
       - prometheus-data:/prometheus
     ports:
-      - ${BIND_ADDRESS:-127.0.0.1}:9090:9090
+      - 127.0.0.1:9090:9090
     healthcheck:
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/ready"]
       interval: 10s
@@ -293,7 +313,7 @@ services:
       - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
       - grafana-data:/var/lib/grafana
     ports:
-      - ${BIND_ADDRESS:-127.0.0.1}:3000:3000
+      - 127.0.0.1:3000:3000
     healthcheck:
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:3000/api/health"]
       interval: 10s
@@ -317,8 +337,8 @@ services:
     # OTLP from processes outside compose too (e.g. `make up` with
     # OTEL_EXPORTER_OTLP_ENDPOINT=http://127.0.0.1:4318).
     ports:
-      - ${BIND_ADDRESS:-127.0.0.1}:4317:4317
-      - ${BIND_ADDRESS:-127.0.0.1}:4318:4318
+      - 127.0.0.1:4317:4317
+      - 127.0.0.1:4318:4318
     depends_on:
       jaeger:
         condition: service_started
@@ -333,7 +353,7 @@ services:
     image: jaegertracing/jaeger:2.11.0
     restart: unless-stopped
     ports:
-      - ${BIND_ADDRESS:-127.0.0.1}:16686:16686
+      - 127.0.0.1:16686:16686
     deploy:
       resources:
         limits:

@@ -1,7 +1,8 @@
 """Our services as apps in the test's own event loop, each served by uvicorn on a free
 loopback port (the clients under test speak aiohttp, over a socket): no process of their
 own. Each app is built from a settings object (not the environment); uvicorn runs its
-lifespan as a server does, and answers 500 for an exception in it."""
+lifespan as a server does, and answers 500 for an exception in it. Clients carry the
+service token (`tests.procs`)."""
 
 import asyncio
 import contextlib
@@ -17,6 +18,7 @@ from hypereyes_policy_sim.app import create_app as create_policy_sim
 from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_search.app import create_app as create_search_adapter
 from hypereyes_search.settings import SearchSettings
+from tests.procs import SERVICE_AUTH
 from tests.waits import eventually
 
 
@@ -37,7 +39,8 @@ async def serve(app: Any, path: str = "") -> AsyncIterator[httpx.AsyncClient]:
     try:
         await eventually(started, timeout_s=30, what="the in-process server to start")
         port = listening.getsockname()[1]
-        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}{path}") as http:
+        base_url = f"http://127.0.0.1:{port}{path}"
+        async with httpx.AsyncClient(base_url=base_url, headers=SERVICE_AUTH) as http:
             yield http
     finally:
         server.should_exit = True

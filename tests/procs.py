@@ -1,5 +1,11 @@
-"""Our services and the fake SerpAPI as real processes, for tests and benchmarks."""
+"""Our services and the fake SerpAPI as real processes, for tests and benchmarks.
 
+Every process started here, and every client made in the same process, shares one
+service token: `SERVICE_TOKEN`, set in this process's environment at import (unless one
+is there already) and inherited by the children, as a deployment sets it on each pod."""
+
+import os
+import secrets
 import sys
 from pathlib import Path
 
@@ -8,6 +14,9 @@ import httpx
 from hypereyes_cli.supervisor import Process, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
+SERVICE_TOKEN = os.environ.setdefault("HYPEREYES_SERVICE_TOKEN", secrets.token_urlsafe(32))
+SERVICE_AUTH = {"Authorization": f"Bearer {SERVICE_TOKEN.split(',')[0]}"}
+"""What a test's own HTTP client sends to an internal API."""
 
 
 def start_fake_serpapi(
@@ -58,9 +67,21 @@ def start_service(
 def start_search_adapter(
     env: dict[str, str], port: int | None = None, log_dir: Path | None = None
 ) -> tuple[Process, str]:
-    port = port or free_port()
-    env = {"PUBLIC_BASE_URL": f"http://127.0.0.1:{port}", **env}
-    return start_service("search-adapter", "hypereyes_search", "/readyz", env, port, log_dir)
+    """The adapter; its public listener (signed images only) on a port of its own, which
+    `PUBLIC_BASE_URL` names (an `env` that sets SEARCH_PUBLIC_PORT keeps it)."""
+    public = int(env.get("SEARCH_PUBLIC_PORT") or free_port())
+    env = {
+        "SEARCH_PUBLIC_PORT": str(public),
+        "PUBLIC_BASE_URL": f"http://127.0.0.1:{public}",
+        **env,
+    }
+    proc, url = start_service("search-adapter", "hypereyes_search", "/readyz", env, port, log_dir)
+    PUBLIC_URLS[url] = f"http://127.0.0.1:{public}"
+    return proc, url
+
+
+PUBLIC_URLS: dict[str, str] = {}
+"""Each adapter's public listener, by its internal URL (`start_search_adapter`'s)."""
 
 
 def start_policy_sim(

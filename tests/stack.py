@@ -72,12 +72,14 @@ def stack(
     adapter_env: dict[str, str] | None = None,
     common_env: dict[str, str] | None = None,
     policy_url: str | None = None,
+    redis: str | None = None,
     **gateway_env: str | int | float,
 ) -> Iterator[Stack]:
     """`common_env` goes to every service; the others to one each (the gateway's as
-    keyword arguments). With `policy_url` (a real vLLM), no policy-sim is started."""
+    keyword arguments). With `policy_url` (a real vLLM), no policy-sim is started; with
+    `redis` (the URL of one the test started: with a password, over TLS), no private Redis."""
     common = common_env or {}
-    with redis_server() as redis_url, image_server() as images_port:
+    with _redis(redis) as redis_url, image_server() as images_port:
         procs: list[Process] = []
         try:
             adapter, adapter_url = start_search_adapter(
@@ -119,3 +121,12 @@ def stack(
         finally:
             for proc in reversed(procs):
                 proc.stop()
+
+
+@contextlib.contextmanager
+def _redis(url: str | None) -> Iterator[str]:
+    if url is not None:
+        yield url
+        return
+    with redis_server() as started:
+        yield started

@@ -9,11 +9,14 @@ metadata:
   labels:
     app.kubernetes.io/part-of: hypereyes
 data:
-  # Redis: the ExternalName Service in redis.yaml. With a password, or TLS (rediss://, where
-  # the host name must match the certificate), set REDIS_URL in the hypereyes-redis Secret
-  # instead: it comes after this ConfigMap and wins.
+  # Redis: the ExternalName Service in redis.yaml. The URL the services use, with the ACL
+  # user's password (rediss:// for TLS, where the host name must match the certificate),
+  # is in the hypereyes-redis Secret: it comes after this ConfigMap and wins.
   REDIS_URL: redis://redis:6379/0
   SEARCH_URL: http://search-adapter:8090
+  # Where SerpAPI fetches the crops: the Ingress host (ingress.yaml), whose /v1/images/
+  # reaches the adapter's public listener.
+  PUBLIC_BASE_URL: https://hypereyes.example.com
   POLICY_URL: http://vllm:8000/v1
   # The name vLLM serves the checkpoint under (SERVED_MODEL_NAME in vllm-config).
   POLICY_MODEL: hypereyes-30b

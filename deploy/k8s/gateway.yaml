@@ -45,9 +45,9 @@ spec:
           envFrom:
             - configMapRef:
                 name: hypereyes-config
+            # REDIS_URL with the ACL user and its password.
             - secretRef:
                 name: hypereyes-redis
-                optional: true
             - secretRef:
                 name: hypereyes-gateway
           resources:

@@ -1,6 +1,7 @@
 # HyperEyes Serve on Kubernetes. Needs: the NVIDIA device plugin (nvidia.com/gpu), KEDA
 # (orchestrator autoscaling), the Prometheus Operator (ServiceMonitor), metrics-server
-# (CPU autoscaling), a Redis 7+ (redis.yaml), the images built from the Dockerfiles and
+# (CPU autoscaling), an ingress controller (ingress.yaml), a CNI that enforces
+# NetworkPolicy (networkpolicy.yaml), a Redis 7+ with the ACL user (redis.yaml), the images built from the Dockerfiles and
 # pushed (`kustomize edit set image hypereyes-gateway=<registry>/hypereyes-gateway:<tag>`,
 # same for hypereyes-orchestrator and hypereyes-search), and the Secrets of
 # secret.example.yaml (not listed here: it is a template, never applied).
@@ -21,6 +22,8 @@ resources:
   - search-adapter.yaml
   - vllm.yaml
   - servicemonitor.yaml
+  - networkpolicy.yaml
+  - ingress.yaml
 configMapGenerator:
   # The same script docker-compose runs; its content hash is in the name, so a change
   # rolls the vLLM pod.

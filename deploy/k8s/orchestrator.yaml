@@ -48,9 +48,12 @@ spec:
           envFrom:
             - configMapRef:
                 name: hypereyes-config
+            # REDIS_URL with the ACL user and its password.
             - secretRef:
                 name: hypereyes-redis
-                optional: true
+            # HYPEREYES_SERVICE_TOKEN: what the internal APIs require and their callers send.
+            - secretRef:
+                name: hypereyes-service
           resources:
             requests:
               cpu: 500m
@@ -121,8 +124,8 @@ spec:
 # taking the larger: runs taken and not finished (the PEL, XPENDING) against 24 per worker
 # (three quarters of ORCH_CONCURRENCY), and runs no worker has taken yet (the group's lag,
 # XINFO GROUPS; Redis 7+) against 8 per worker. The KEDA operator runs in another
-# namespace, so the Redis address is the Service's full name. With a Redis password, add a
-# TriggerAuthentication and `authenticationRef` to both triggers.
+# namespace, so the Redis address is the Service's full name; it signs in as the services
+# do, with the ACL user of the hypereyes-redis Secret (TriggerAuthentication below).
 apiVersion: keda.sh/v1alpha1
 kind: ScaledObject
 metadata:
@@ -157,6 +160,8 @@ spec:
         stream: "hx:{runs}"
         consumerGroup: workers
         pendingEntriesCount: "24"
+      authenticationRef:
+        name: hypereyes-redis
     - type: redis-streams
       name: runs-waiting
       metadata:
@@ -164,3 +169,23 @@ spec:
         stream: "hx:{runs}"
         consumerGroup: workers
         lagCount: "8"
+      authenticationRef:
+        name: hypereyes-redis
+---
+# The Redis credentials KEDA's redis-streams scaler signs in with: the ACL user and its
+# password, from the Secret the services read theirs from.
+apiVersion: keda.sh/v1alpha1
+kind: TriggerAuthentication
+metadata:
+  name: hypereyes-redis
+  labels:
+    app.kubernetes.io/name: orchestrator
+    app.kubernetes.io/part-of: hypereyes
+spec:
+  secretTargetRef:
+    - parameter: username
+      name: hypereyes-redis
+      key: REDIS_USERNAME
+    - parameter: password
+      name: hypereyes-redis
+      key: REDIS_PASSWORD

@@ -1,5 +1,7 @@
-# The search adapter (README, "Search adapter"), port 8090. Scaled on CPU (2 to 10): the
-# upstream cap (SEARCH_MAX_INFLIGHT, 64) is global, held in Redis, whatever the replicas.
+# The search adapter (README, "Search adapter"): its search API on port 8090 (inside the
+# cluster, behind the service token), its public listener on 8089 (signed image links
+# and nothing else: the Ingress routes /v1/images/ there, for SerpAPI). Scaled on CPU (2 to
+# 10): the upstream cap (SEARCH_MAX_INFLIGHT, 64) is global, held in Redis.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -42,12 +44,17 @@ spec:
           ports:
             - name: http
               containerPort: 8090
+            - name: public
+              containerPort: 8089
           envFrom:
             - configMapRef:
                 name: hypereyes-config
+            # REDIS_URL with the ACL user and its password.
             - secretRef:
                 name: hypereyes-redis
-                optional: true
+            # HYPEREYES_SERVICE_TOKEN: what the internal APIs require and their callers send.
+            - secretRef:
+                name: hypereyes-service
             # SEARCH_URL_SIGNING_KEY (the same on every replica) and SERPAPI_API_KEY.
             - secretRef:
                 name: hypereyes-search
@@ -106,6 +113,22 @@ spec:
     - name: http
       port: 8090
       targetPort: http
+---
+# The public listener alone, for the Ingress: no search, no metrics (docs/security.md).
+apiVersion: v1
+kind: Service
+metadata:
+  name: search-adapter-public
+  labels:
+    app.kubernetes.io/name: search-adapter
+    app.kubernetes.io/part-of: hypereyes
+spec:
+  selector:
+    app.kubernetes.io/name: search-adapter
+  ports:
+    - name: public
+      port: 8089
+      targetPort: public
 ---
 apiVersion: policy/v1
 kind: PodDisruptionBudget

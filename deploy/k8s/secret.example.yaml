@@ -8,6 +8,12 @@
 #   kubectl -n hypereyes create secret generic hypereyes-search \
 #     --from-literal=SEARCH_URL_SIGNING_KEY="$(openssl rand -hex 32)" \
 #     --from-literal=SERPAPI_API_KEY="$SERPAPI_API_KEY"
+#   kubectl -n hypereyes create secret generic hypereyes-service \
+#     --from-literal=HYPEREYES_SERVICE_TOKEN="$(openssl rand -hex 32)"
+#   password=$(openssl rand -hex 32)    # the ACL user's, set on your Redis too
+#   kubectl -n hypereyes create secret generic hypereyes-redis \
+#     --from-literal=REDIS_URL="redis://hypereyes:$password@redis:6379/0" \
+#     --from-literal=REDIS_USERNAME=hypereyes --from-literal=REDIS_PASSWORD="$password"
 apiVersion: v1
 kind: Secret
 metadata:
@@ -28,14 +34,28 @@ stringData:
   # Optional: web search through SerpAPI (the local demo corpus without it).
   SERPAPI_API_KEY: REPLACE_ME_WITH_SERPAPI_KEY_OR_DELETE_THIS_LINE
 ---
-# Optional (every service): a REDIS_URL with credentials, e.g. rediss://user:pass@host:6380/0.
+# Required (every service): REDIS_URL with the ACL user and its password (rediss:// for
+# TLS, e.g. rediss://hypereyes:PASSWORD@redis:6380/0); the same user and password apart,
+# for KEDA's scaler (docs/security.md#redis). Its ACL: deploy/redis/start.sh.
 apiVersion: v1
 kind: Secret
 metadata:
   name: hypereyes-redis
 type: Opaque
 stringData:
-  REDIS_URL: REPLACE_ME_WITH_REDIS_URL_OR_DELETE_THIS_SECRET
+  REDIS_URL: REPLACE_ME_WITH_REDIS_URL_OF_THE_ACL_USER
+  REDIS_USERNAME: REPLACE_ME_WITH_THE_ACL_USER_hypereyes
+  REDIS_PASSWORD: REPLACE_ME_WITH_ITS_PASSWORD
+---
+# Required (the orchestrator, the search adapter, vLLM): the token the internal APIs
+# require and their callers send; during a rotation two, comma-separated.
+apiVersion: v1
+kind: Secret
+metadata:
+  name: hypereyes-service
+type: Opaque
+stringData:
+  HYPEREYES_SERVICE_TOKEN: REPLACE_ME_WITH_32_RANDOM_BYTES_HEX
 ---
 # Optional (vLLM): a Hugging Face token, for a gated or private checkpoint.
 apiVersion: v1

@@ -58,6 +58,12 @@ spec:
                 name: hypereyes-vllm
                 optional: true
           env:
+            # serve.sh makes it vLLM's --api-key: the workers' calls carry it.
+            - name: HYPEREYES_SERVICE_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: hypereyes-service
+                  key: HYPEREYES_SERVICE_TOKEN
             # vLLM, PyTorch and Triton keep caches and compiled kernels under HOME.
             - name: HOME
               value: /home/vllm

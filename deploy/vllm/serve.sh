@@ -7,7 +7,8 @@
 # Environment: HYPEREYES_MODEL (required: a local path or a hub id), SERVED_MODEL_NAME
 # (what POLICY_MODEL names; default hypereyes-30b), TENSOR_PARALLEL_SIZE (1), PORT (8000),
 # MAX_MODEL_LEN (40960), GPU_MEMORY_UTILIZATION (0.90), OTEL_EXPORTER_OTLP_TRACES_ENDPOINT
-# (optional), VLLM_BIN (vllm; tests set it to a stand-in that prints its arguments).
+# (optional), HYPEREYES_SERVICE_TOKEN (the --api-key clients must send; comma-separated
+# during a rotation), VLLM_BIN (vllm; tests set it to a stand-in that prints its arguments).
 set -euo pipefail
 
 : "${HYPEREYES_MODEL:?set HYPEREYES_MODEL to the checkpoint (a path or a hub id)}"
@@ -37,6 +38,13 @@ if ((tp > 1)); then
   # Shard the ViT by data, not by tensor: it is small, and tensor-parallel all-reduces
   # would cost more than they save (vLLM's Qwen3-VL recipe).
   args+=(--mm-encoder-tp-mode data --enable-expert-parallel)
+fi
+if [[ -n "${HYPEREYES_SERVICE_TOKEN:-}" ]]; then
+  # The OpenAI API needs the service token (during a rotation each of several). vLLM
+  # checks it under /v1 only and leaves its other routes open: keep vLLM unpublished,
+  # behind the NetworkPolicy (docs/security.md).
+  IFS=, read -ra tokens <<< "$HYPEREYES_SERVICE_TOKEN"
+  args+=(--api-key "${tokens[@]}")
 fi
 if [[ -n "${OTEL_EXPORTER_OTLP_TRACES_ENDPOINT:-}" ]]; then
   args+=(--otlp-traces-endpoint "$OTEL_EXPORTER_OTLP_TRACES_ENDPOINT")

@@ -20,6 +20,7 @@ from hypereyes_orchestrator.store import STREAM
 from tests.balancer import Balancer
 from tests.cluster import ClusterServers
 from tests.procs import (
+    SERVICE_AUTH,
     start_fake_serpapi,
     start_gateway,
     start_policy_sim,
@@ -56,6 +57,8 @@ class Slot:
 
     name: str
     port: int
+    public_port: int = 0
+    """An adapter's public listener (signed images)."""
     process: Process | None = None
     starts: int = 0
 
@@ -67,6 +70,8 @@ class ChaosStack:
     fake_serpapi: str = ""
     policy: str = ""
     balancer: Balancer | None = None
+    public: Balancer | None = None
+    """The adapters' public listeners behind their own Service, which SerpAPI reaches."""
     workers: list[Slot] = field(default_factory=list)
     adapters: list[Slot] = field(default_factory=list)
     gateways: list[Slot] = field(default_factory=list)
@@ -116,7 +121,7 @@ class ChaosStack:
         slot.process, _ = await asyncio.to_thread(start_worker, env, slot.port, self.logs)
 
     async def start_adapter(self, slot: Slot) -> None:
-        assert self.balancer is not None
+        assert self.public is not None
         slot.starts += 1
         env = {
             **self._common(),
@@ -128,8 +133,9 @@ class ChaosStack:
             "SERPAPI_BACKOFF_MAX_S": "1",
             "SEARCH_MAX_INFLIGHT": str(SEARCH_CAP),
             "SEARCH_URL_SIGNING_KEY": "chaos-signing-key",
-            # SerpAPI fetches the crops from the public address: the Service, any replica.
-            "PUBLIC_BASE_URL": self.balancer.url,
+            # SerpAPI fetches the crops from the public Service: any replica's listener.
+            "SEARCH_PUBLIC_PORT": str(slot.public_port),
+            "PUBLIC_BASE_URL": self.public.url,
         }
         slot.process, _ = await asyncio.to_thread(start_search_adapter, env, slot.port, self.logs)
 
@@ -163,7 +169,8 @@ class ChaosStack:
 
     async def set_policy_faults(self, **faults: float) -> None:
         async with httpx.AsyncClient() as client:
-            response = await client.put(f"{self.policy}/_control/faults", json=faults)
+            control = f"{self.policy}/_control/faults"
+            response = await client.put(control, json=faults, headers=SERVICE_AUTH)
             response.raise_for_status()
 
     async def serpapi_stats(self) -> dict[str, object]:
@@ -203,9 +210,12 @@ async def chaos_stack(folder: Path, seed: int, *, cluster: bool) -> AsyncIterato
         }
         sim, stack.policy = await asyncio.to_thread(start_policy_sim, sim_env, None, stack.logs)
         stack._others.append(sim)
-        stack.adapters = [Slot(f"adapter-{i + 1}", free_port()) for i in range(ADAPTERS)]
+        stack.adapters = [
+            Slot(f"adapter-{i + 1}", free_port(), free_port()) for i in range(ADAPTERS)
+        ]
         stack.balancer = Balancer([slot.port for slot in stack.adapters])
-        with stack.balancer.running():
+        stack.public = Balancer([slot.public_port for slot in stack.adapters])
+        with stack.balancer.running(), stack.public.running():
             await asyncio.gather(*(stack.start_adapter(slot) for slot in stack.adapters))
             stack.workers = [Slot(f"worker-{i + 1}", 0) for i in range(WORKERS)]
             await asyncio.gather(*(stack.start_worker(slot) for slot in stack.workers))

@@ -19,7 +19,7 @@ from hypereyes.protocol.actions import parse_turn
 from hypereyes_cli.supervisor import Process
 from hypereyes_policy_sim import requestlog
 from hypereyes_search.settings import DEMO_CORPUS_DIR
-from tests.procs import start_policy_sim
+from tests.procs import SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
 
 MODEL = "hypereyes-policy-sim"
 STOPS = ["</tool_call>", "</answer>"]
@@ -93,7 +93,7 @@ class Item:
 async def test_the_heuristic_searches_every_mosaic_cell_then_reads_then_answers(
     start_sim: SimFactory,
 ) -> None:
-    client = openai.AsyncOpenAI(base_url=start_sim(), api_key="unused", max_retries=0)
+    client = openai.AsyncOpenAI(base_url=start_sim(), api_key=SERVICE_TOKEN, max_retries=0)
     question = "Which of these two people flew on a Space Shuttle?"
     messages: list[Any] = [
         {"role": "system", "content": "system prompt"},
@@ -155,7 +155,7 @@ async def test_the_heuristic_searches_every_mosaic_cell_then_reads_then_answers(
 
 
 async def test_a_single_photo_is_searched_whole(start_sim: SimFactory) -> None:
-    client = openai.AsyncOpenAI(base_url=start_sim(), api_key="unused", max_retries=0)
+    client = openai.AsyncOpenAI(base_url=start_sim(), api_key=SERVICE_TOKEN, max_retries=0)
     photo = Image.open(DEMO_CORPUS_DIR / "images" / "rocket.jpg")
     messages: Any = [user_turn(photo, "What is launching?")]
     reply = await client.chat.completions.create(
@@ -168,7 +168,7 @@ async def test_a_single_photo_is_searched_whole(start_sim: SimFactory) -> None:
 async def test_an_image_sent_with_a_uuid_may_be_named_by_it_alone_as_vllm_allows(
     start_sim: SimFactory,
 ) -> None:
-    client = openai.AsyncOpenAI(base_url=start_sim(), api_key="unused", max_retries=0)
+    client = openai.AsyncOpenAI(base_url=start_sim(), api_key=SERVICE_TOKEN, max_retries=0)
     full: Any = [user_turn(mosaic(["coins.jpg", "coffee.jpg"], 2), "What?")]
     full[0]["content"][0]["uuid"] = "mosaic-1"
     lean: Any = [json.loads(json.dumps(full[0]))]
@@ -184,7 +184,7 @@ async def test_an_image_sent_with_a_uuid_may_be_named_by_it_alone_as_vllm_allows
 
 
 async def test_streaming_gives_the_same_completion_and_usage_last(start_sim: SimFactory) -> None:
-    client = openai.AsyncOpenAI(base_url=start_sim(), api_key="unused", max_retries=0)
+    client = openai.AsyncOpenAI(base_url=start_sim(), api_key=SERVICE_TOKEN, max_retries=0)
     messages: Any = [user_turn(mosaic(["coins.jpg", "coffee.jpg", "chelsea.jpg"], 3), "What?")]
     plain = await client.chat.completions.create(
         model=MODEL, messages=messages, stop=STOPS, extra_body=EXTRA
@@ -209,9 +209,11 @@ async def test_hidden_reasoning_tokens_are_counted_and_take_their_time(
 ) -> None:
     """SIM_REASONING_TOKENS lengthens a turn as a reasoning model's would: its tokens are
     in `completion_tokens` and generated at SIM_ITL_MS each, while the text is the same."""
-    plain = openai.AsyncOpenAI(base_url=start_sim(), api_key="unused", max_retries=0)
+    plain = openai.AsyncOpenAI(base_url=start_sim(), api_key=SERVICE_TOKEN, max_retries=0)
     thinking = openai.AsyncOpenAI(
-        base_url=start_sim(SIM_REASONING_TOKENS=100, SIM_ITL_MS=3), api_key="unused", max_retries=0
+        base_url=start_sim(SIM_REASONING_TOKENS=100, SIM_ITL_MS=3),
+        api_key=SERVICE_TOKEN,
+        max_retries=0,
     )
     messages: Any = [user_turn(mosaic(["coins.jpg", "coffee.jpg"], 2), "What?")]
     short = await plain.chat.completions.create(model=MODEL, messages=messages, stop=STOPS)
@@ -253,7 +255,9 @@ async def test_the_script_policy_replays_turns_by_question(
     script = tmp_path / "script.jsonl"
     script.write_text(json.dumps({"question": "What is the answer?", "turns": turns}) + "\n")
     client = openai.AsyncOpenAI(
-        base_url=start_sim(SIM_POLICY="script", SIM_SCRIPT=script), api_key="unused", max_retries=0
+        base_url=start_sim(SIM_POLICY="script", SIM_SCRIPT=script),
+        api_key=SERVICE_TOKEN,
+        max_retries=0,
     )
     messages: list[Any] = [{"role": "user", "content": "What is the answer?"}]
     first = await client.chat.completions.create(model=MODEL, messages=messages)
@@ -269,7 +273,7 @@ async def test_the_script_policy_replays_turns_by_question(
 
 async def test_vllm_style_errors(start_sim: SimFactory) -> None:
     client = openai.AsyncOpenAI(
-        base_url=start_sim(SIM_MAX_MODEL_LEN=50), api_key="unused", max_retries=0
+        base_url=start_sim(SIM_MAX_MODEL_LEN=50), api_key=SERVICE_TOKEN, max_retries=0
     )
     with pytest.raises(openai.NotFoundError, match="The model `gpt-4o` does not exist"):
         await client.chat.completions.create(
@@ -313,13 +317,13 @@ async def test_vllm_style_errors(start_sim: SimFactory) -> None:
 
 async def test_fault_injection_and_vllm_metrics(start_sim: SimFactory) -> None:
     base = start_sim(SIM_ERROR_RATE=1, SIM_ERROR_STATUS=429)
-    client = openai.AsyncOpenAI(base_url=base, api_key="unused", max_retries=0)
+    client = openai.AsyncOpenAI(base_url=base, api_key=SERVICE_TOKEN, max_retries=0)
     with pytest.raises(openai.RateLimitError):
         await client.chat.completions.create(
             model=MODEL, messages=[{"role": "user", "content": "hi"}]
         )
     malformed_base = start_sim(SIM_MALFORMED_RATE=1)
-    malformed = openai.AsyncOpenAI(base_url=malformed_base, api_key="unused")
+    malformed = openai.AsyncOpenAI(base_url=malformed_base, api_key=SERVICE_TOKEN)
     reply = await malformed.chat.completions.create(
         model=MODEL, messages=[{"role": "user", "content": "What is the tallest tower?"}]
     )
@@ -346,20 +350,20 @@ async def test_faults_change_while_it_runs_and_every_answer_is_logged(
     log = tmp_path / "answered.jsonl"
     base = start_sim(SIM_CONTROL="true", SIM_REQUEST_LOG=log)
     control = base.removesuffix("/v1") + "/_control/faults"
-    client = openai.AsyncOpenAI(base_url=base, api_key="unused", max_retries=0)
+    client = openai.AsyncOpenAI(base_url=base, api_key=SERVICE_TOKEN, max_retries=0)
     first = [{"role": "user", "content": "What is the tallest tower? [tag-1]"}]
     reply = await client.chat.completions.create(model=MODEL, messages=first)  # type: ignore[arg-type]
     said = reply.choices[0].message.content or ""
 
     burst = {"error_rate": 1, "error_status": 503}
-    assert httpx.put(control, json=burst).json()["error_status"] == 503
+    assert httpx.put(control, json=burst, headers=SERVICE_AUTH).json()["error_status"] == 503
     later = [*first, {"role": "assistant", "content": said}, {"role": "user", "content": "go"}]
     with pytest.raises(openai.InternalServerError):
         await client.chat.completions.create(model=MODEL, messages=later)  # type: ignore[arg-type]
-    httpx.put(control, json={}).raise_for_status()
-    assert httpx.get(control).json()["error_rate"] == 0
+    httpx.put(control, json={}, headers=SERVICE_AUTH).raise_for_status()
+    assert httpx.get(control, headers=SERVICE_AUTH).json()["error_rate"] == 0
     await client.chat.completions.create(model=MODEL, messages=later)  # type: ignore[arg-type]
-    assert httpx.put(control, json={"error_rate": 2}).status_code == 400
+    assert httpx.put(control, json={"error_rate": 2}, headers=SERVICE_AUTH).status_code == 400
 
     # The refused request is not in the log: only what was answered, in order.
     answered = requestlog.read(log)
@@ -370,7 +374,8 @@ async def test_faults_change_while_it_runs_and_every_answer_is_logged(
 
 async def test_without_control_the_faults_are_fixed(start_sim: SimFactory) -> None:
     base = start_sim()
-    assert httpx.put(base.removesuffix("/v1") + "/_control/faults", json={}).status_code in (
+    control = base.removesuffix("/v1") + "/_control/faults"
+    assert httpx.put(control, json={}, headers=SERVICE_AUTH).status_code in (
         404,
         405,
     )

@@ -27,6 +27,7 @@ from hypereyes_search.signing import ImageURLSigner
 from hypereyes_search.singleflight import LEASE_S
 from tests.balancer import Balancer
 from tests.conftest import AdapterFactory
+from tests.procs import PUBLIC_URLS, SERVICE_AUTH
 from tests.waits import eventually
 
 
@@ -313,7 +314,7 @@ async def test_a_killed_replicas_leases_expire(
     configure_fake(fake_serpapi, latency_ms=30_000)
     doomed, url = start_adapter(**serpapi_env, SEARCH_LEASE_TTL_S=1)
     pending = asyncio.create_task(
-        httpx.AsyncClient(timeout=60).post(
+        httpx.AsyncClient(timeout=60, headers=SERVICE_AUTH).post(
             f"{url}/v1/search", json={"entries": [{"text": f"hang {i}"} for i in range(10)]}
         )
     )
@@ -347,7 +348,8 @@ async def test_image_search_goes_through_a_signed_url_that_serpapi_fetches(
     sent = search_thumbnail(decode_image(original).image)  # 1024 px, JPEG q95
     assert fake_stats(fake_serpapi)["fetched_sha256"] == [content_hash(sent)]
     assert content_hash(sent)[:12] in result.items[0].title
-    assert httpx.get(f"{url}/v1/images/{'a' * 64}.9999999999.forged").status_code == 404
+    forged = f"{PUBLIC_URLS[url]}/v1/images/{'a' * 64}.9999999999.forged"
+    assert httpx.get(forged).status_code == 404
 
 
 async def test_an_image_ref_is_read_from_redis(
@@ -435,7 +437,9 @@ def test_bad_input_is_a_clear_4xx_and_nothing_is_searched_or_cached(
     message: str,
 ) -> None:
     response = httpx.post(
-        f"{strict_adapter}/v1/search", content=body, headers={"content-type": "application/json"}
+        f"{strict_adapter}/v1/search",
+        content=body,
+        headers={"content-type": "application/json", **SERVICE_AUTH},
     )
     assert response.status_code == 422, response.text
     assert message in response.json()["error"]["message"]
@@ -448,7 +452,8 @@ def test_a_body_over_the_limit_is_refused_with_413(
     start_adapter: AdapterFactory, fake_serpapi: str
 ) -> None:
     _, url = start_adapter(SEARCH_MAX_BODY_BYTES=1000)
-    response = httpx.post(f"{url}/v1/search", json={"entries": [{"text": "x" * 2000}]})
+    body = {"entries": [{"text": "x" * 2000}]}
+    response = httpx.post(f"{url}/v1/search", json=body, headers=SERVICE_AUTH)
     assert response.status_code == 413
     assert "over the limit of 1,000 bytes" in response.json()["error"]["message"]
 
@@ -458,7 +463,9 @@ def test_a_body_over_the_limit_is_refused_with_413(
         yield b'"}]}'
 
     chunked = httpx.post(
-        f"{url}/v1/search", content=chunks(), headers={"content-type": "application/json"}
+        f"{url}/v1/search",
+        content=chunks(),
+        headers={"content-type": "application/json", **SERVICE_AUTH},
     )
     assert chunked.status_code == 413
 
@@ -488,11 +495,12 @@ def test_a_lost_redis_is_a_503_for_the_batch_and_for_an_image_link(fake_serpapi:
         env = {"REDIS_URL": private, "REDIS_SOCKET_TIMEOUT_S": "1", "SEARCH_URL_SIGNING_KEY": key}
         proc, url = start_search_adapter(env)
     try:  # the Redis server is gone now
-        response = httpx.post(f"{url}/v1/search", json={"entries": [{"text": "x"}]}, timeout=30)
+        body = {"entries": [{"text": "x"}]}
+        response = httpx.post(f"{url}/v1/search", json=body, headers=SERVICE_AUTH, timeout=30)
         assert response.status_code == 503 and response.headers["retry-after"] == "1"
         assert "Redis is unavailable" in response.json()["error"]["message"]
         token = ImageURLSigner(key.encode(), ttl_s=60).sign("0" * 64)
-        link = httpx.get(f"{url}/v1/images/{token}", timeout=30)  # SerpAPI fetching a crop
+        link = httpx.get(f"{PUBLIC_URLS[url]}/v1/images/{token}", timeout=30)  # SerpAPI
         assert link.status_code == 503 and link.headers["retry-after"] == "1"
         assert httpx.get(f"{url}/readyz").status_code == 503
     finally:
@@ -501,14 +509,15 @@ def test_a_lost_redis_is_a_503_for_the_batch_and_for_an_image_link(fake_serpapi:
 
 def test_a_non_ascii_image_token_is_a_404(start_adapter: AdapterFactory) -> None:
     _, url = start_adapter()
-    assert httpx.get(f"{url}/v1/images/{'a' * 64}.1.%C3%A9").status_code == 404
+    assert httpx.get(f"{PUBLIC_URLS[url]}/v1/images/{'a' * 64}.1.%C3%A9").status_code == 404
 
 
 def test_health_readiness_and_metrics(start_adapter: AdapterFactory) -> None:
     _, url = start_adapter()
     assert httpx.get(f"{url}/healthz").json() == {"status": "ok"}
     assert httpx.get(f"{url}/readyz").json() == {"status": "ready", "backend": "local"}
-    httpx.post(f"{url}/v1/search", json={"entries": [{"text": "Hubble"}, {"text": "Hubble"}]})
+    body = {"entries": [{"text": "Hubble"}, {"text": "Hubble"}]}
+    httpx.post(f"{url}/v1/search", json=body, headers=SERVICE_AUTH)
     metrics = httpx.get(f"{url}/metrics").text
     for line in (
         'hypereyes_search_requests_total{backend="local",kind="text",outcome="ok"} 2.0',

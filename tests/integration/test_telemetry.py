@@ -19,7 +19,7 @@ from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_search.app import create_app
 from hypereyes_search.settings import SearchSettings
 from tests.conftest import FAKE_SERPAPI_KEY
-from tests.procs import start_policy_sim, start_search_adapter
+from tests.procs import SERVICE_AUTH, start_policy_sim, start_search_adapter
 
 EXPORTER = InMemorySpanExporter()
 
@@ -57,7 +57,7 @@ async def test_a_batch_continues_the_callers_trace_with_a_span_per_upstream_requ
     EXPORTER.clear()
     tracer = trace.get_tracer("test")
     with tracer.start_as_current_span("orchestrator turn") as caller:
-        headers: dict[str, str] = {}
+        headers: dict[str, str] = dict(SERVICE_AUTH)
         propagate.inject(headers)
     transport = httpx.ASGITransport(app=adapter)  # type: ignore[arg-type]
     async with httpx.AsyncClient(transport=transport, base_url="http://adapter") as client:

@@ -15,7 +15,7 @@ from opentelemetry.proto.collector.trace.v1.trace_service_pb2 import ExportTrace
 from demo.mosaics import HERE, MOSAICS
 from hypereyes_cli.supervisor import free_port, wait_until
 from tests.conftest import FAKE_SERPAPI_KEY
-from tests.procs import start_fake_serpapi
+from tests.procs import SERVICE_TOKEN, start_fake_serpapi
 from tests.stack import Stack, stack
 
 TRACE_ID = "4bf92f3577b34da6a3ce929d0e0e4736"
@@ -164,3 +164,6 @@ def test_one_ask_is_one_trace_from_the_gateway_to_the_upstream(
         ]
         assert {"POST /v1/search", "invoke_agent hypereyes", "POST /v1/ask"} <= set(chain)
         assert FAKE_SERPAPI_KEY not in str(upstream.attributes)
+    # No secret on any span: neither SerpAPI's key nor the token our services send.
+    for span in trace:
+        assert SERVICE_TOKEN not in str(span.attributes), span.name

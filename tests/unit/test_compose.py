@@ -55,6 +55,7 @@ OURS = {
     "policy-sim": Ours("hypereyes-policy-sim", SimSettings, "hypereyes_policy_sim.app", "/health"),
 }
 # What the images we don't build listen on inside the network.
+REDIS_URL = "redis://hypereyes:not-a-secret-password@redis:6379/0"
 THEIR_PORTS = {"redis": {6379}, "otel-collector": {4317, 4318}, "jaeger": {4317, 4318, 16686}}
 PROFILED = {"policy-sim": ["sim"], "vllm": ["gpu"]}
 # Read by docker compose itself, not interpolated into the file.
@@ -174,7 +175,14 @@ def _default_port(settings: type[BaseSettings]) -> int:
 def _example_env(**overrides: str) -> dict[str, str]:
     """.env.example's values, with the required secrets a user has to fill in filled in."""
     values, _ = _env_example()
-    values.update({"HYPEREYES_API_KEYS": "0" * 64, "GRAFANA_ADMIN_PASSWORD": "not-a-secret"})
+    values.update(
+        {
+            "HYPEREYES_API_KEYS": "0" * 64,
+            "GRAFANA_ADMIN_PASSWORD": "not-a-secret",
+            "HYPEREYES_SERVICE_TOKEN": "not-a-secret-service-token",
+            "REDIS_PASSWORD": "not-a-secret-password",
+        }
+    )
     values.update(overrides)
     return values
 
@@ -318,9 +326,9 @@ def test_service_urls_name_a_service_and_its_port() -> None:
     services = _services()
     env = _example_env()
     expected = {
-        ("gateway", "REDIS_URL"): "redis://redis:6379/0",
-        ("orchestrator", "REDIS_URL"): "redis://redis:6379/0",
-        ("search-adapter", "REDIS_URL"): "redis://redis:6379/0",
+        ("gateway", "REDIS_URL"): REDIS_URL,
+        ("orchestrator", "REDIS_URL"): REDIS_URL,
+        ("search-adapter", "REDIS_URL"): REDIS_URL,
         ("orchestrator", "POLICY_URL"): "http://policy-sim:8000/v1",
         ("orchestrator", "SEARCH_URL"): "http://search-adapter:8090",
     }
@@ -343,7 +351,10 @@ def test_our_ports_match_the_services_defaults_and_are_not_set_otherwise() -> No
     env = _example_env()
     for name, ours in OURS.items():
         service = _services()[name]
-        assert _container_ports(service, env) == {_default_port(ours.settings)}, name
+        ports = {_default_port(ours.settings)}
+        if name == "search-adapter":  # and its public listener's
+            ports.add(SearchSettings.model_fields["SEARCH_PUBLIC_PORT"].default)
+        assert _container_ports(service, env) == ports, name
         assert "PORT" not in _environment(service), f"{name}: the Dockerfile sets PORT"
 
 
@@ -357,16 +368,27 @@ def test_published_ports_are_unique_and_bound_to_the_configured_address() -> Non
             seen[port] = name
     assert seen == {
         8080: "gateway",
-        8090: "search-adapter",
-        8000: "vllm",
+        8089: "search-adapter",  # its public listener: signed images only
         9090: "prometheus",
         3000: "grafana",
         4317: "otel-collector",
         4318: "otel-collector",
         16686: "jaeger",
     }
-    for spec in _services()["gateway"]["ports"]:
-        assert str(spec).startswith("${BIND_ADDRESS:-127.0.0.1}:")
+    # Only the gateway and the public listener may face the outside (BIND_ADDRESS); the
+    # operator's tools stay on this machine; the internal APIs are not published at all.
+    outside = {
+        name
+        for name, service in _services().items()
+        for spec in service.get("ports", [])
+        if str(spec).startswith("${BIND_ADDRESS:-127.0.0.1}:")
+    }
+    assert outside == {"gateway", "search-adapter"}
+    assert [str(p) for p in _services()["search-adapter"]["ports"]] == [
+        "${BIND_ADDRESS:-127.0.0.1}:8089:8089"
+    ]
+    public = SearchSettings.model_fields["SEARCH_PUBLIC_PORT"].default
+    assert public == 8089
 
 
 def test_profiles_sim_and_gpu_hold_the_policy_servers_only() -> None:
@@ -502,3 +524,21 @@ def test_collector_receives_otlp_and_exports_traces_to_jaeger() -> None:
     limiter = config["processors"]["memory_limiter"]
     limit = _services()["otel-collector"]["deploy"]["resources"]["limits"]["memory"]
     assert limiter["limit_mib"] < int(str(limit).removesuffix("m"))
+
+
+def test_internal_apis_and_redis_demand_credentials_from_env() -> None:
+    """The service token on every service that requires or sends it; Redis lets in its ACL
+    user alone, whose password every REDIS_URL carries (from .env, never written here)."""
+    services = _services()
+    for name in ("orchestrator", "search-adapter", "policy-sim", "vllm"):
+        token = _environment(services[name])["HYPEREYES_SERVICE_TOKEN"]
+        assert token is not None and token.startswith("${HYPEREYES_SERVICE_TOKEN:?"), name
+    redis = services["redis"]
+    assert redis["entrypoint"] == ["sh", "/deploy/redis/start.sh"]
+    assert "./deploy/redis:/deploy/redis:ro" in redis["volumes"]
+    assert "--user hypereyes" in " ".join(redis["healthcheck"]["test"])
+    start = (ROOT / "deploy/redis/start.sh").read_text()
+    assert "user default off" in start and "~hx:*" in start and "-@dangerous" in start
+    for name in ("gateway", "orchestrator", "search-adapter"):
+        url = _environment(services[name])["REDIS_URL"]
+        assert url is not None and url.startswith("redis://hypereyes:${REDIS_PASSWORD:?"), name

@@ -8,6 +8,7 @@ itself is checked as well (in the first test).
 
 import copy
 import importlib.util
+import ipaddress
 import os
 import re
 import shutil
@@ -34,9 +35,17 @@ K8S = ROOT / "deploy" / "k8s"
 KUSTOMIZATION = K8S / "kustomization.yaml"
 SECRET_EXAMPLE = "secret.example.yaml"
 VERSION = "1.31"
-BUILTIN_API_VERSIONS = {"v1", "apps/v1", "policy/v1", "autoscaling/v1", "autoscaling/v2"}
+BUILTIN_API_VERSIONS = {
+    "v1",
+    "apps/v1",
+    "policy/v1",
+    "autoscaling/v1",
+    "autoscaling/v2",
+    "networking.k8s.io/v1",
+}
 CUSTOM_KINDS = {
     ("keda.sh/v1alpha1", "ScaledObject"),
+    ("keda.sh/v1alpha1", "TriggerAuthentication"),
     ("monitoring.coreos.com/v1", "ServiceMonitor"),
 }
 SECRET_NAME = re.compile(r"KEY|SECRET|PASSWORD|TOKEN|CREDENTIAL", re.IGNORECASE)
@@ -64,6 +73,8 @@ OURS = {
 FILLED_SECRETS = {
     "hypereyes-gateway": {"HYPEREYES_API_KEYS": "0" * 64},
     "hypereyes-search": {"SEARCH_URL_SIGNING_KEY": "s" * 32, "SERPAPI_API_KEY": "k"},
+    "hypereyes-redis": {"REDIS_URL": "redis://hypereyes:p@redis:6379/0"},
+    "hypereyes-service": {"HYPEREYES_SERVICE_TOKEN": "t" * 32},
 }
 
 
@@ -242,8 +253,11 @@ def test_probes_call_routes_the_apps_serve_on_their_ports() -> None:
     for name, ours in OURS.items():
         container = _container(name)
         assert container["image"] == f"{ours.image}:0.1.0"
-        (port,) = container["ports"]
+        port, *others = container["ports"]
         assert port == {"name": "http", "containerPort": _default_port(ours.settings)}, name
+        public = SearchSettings.model_fields["SEARCH_PUBLIC_PORT"].default
+        expected = [{"name": "public", "containerPort": public}] if name == "search-adapter" else []
+        assert others == expected, name
         for probe, path in (("livenessProbe", "/healthz"), ("readinessProbe", "/readyz")):
             assert container[probe]["httpGet"] == {"path": path, "port": "http"}, (name, probe)
             assert serves(ours.app_module, path), f"{ours.app_module} serves no {path}"
@@ -484,3 +498,183 @@ def test_vllm_runs_the_shared_serve_script_on_a_gpu() -> None:
     assert config["HF_HOME"].startswith("/models/")
     assert volumes[mounts["/dev/shm"]["name"]]["emptyDir"]["medium"] == "Memory"
     assert deployment["spec"]["strategy"] == {"type": "Recreate"}
+
+
+# --- who may talk to whom ------------------------------------------------------------
+
+NAMESPACE = "hypereyes"
+INGRESS_NS = {"kubernetes.io/metadata.name": "ingress-nginx"}
+MONITORING_NS = {"kubernetes.io/metadata.name": "monitoring"}
+OUR_NS = {"kubernetes.io/metadata.name": NAMESPACE}
+
+
+@dataclass(frozen=True)
+class Peer:
+    """One end of a connection: a pod's labels and its namespace's, or an address."""
+
+    labels: dict[str, str] | None = None
+    namespace: dict[str, str] | None = None
+    address: str | None = None
+
+    @classmethod
+    def pod(cls, name: str) -> "Peer":
+        labels = _kind("Deployment")[name]["spec"]["template"]["metadata"]["labels"]
+        return cls(labels, OUR_NS)
+
+
+def _policies_of(pod: Peer, direction: str) -> list[Resource]:
+    return [
+        policy
+        for policy in _kind("NetworkPolicy").values()
+        if direction in policy["spec"]["policyTypes"]
+        and _selects(policy["spec"]["podSelector"].get("matchLabels", {}), pod.labels or {})
+    ]
+
+
+def _peer_matches(rule_peer: Resource, peer: Peer) -> bool:
+    if "ipBlock" in rule_peer:
+        if peer.address is None:
+            return False
+        block = rule_peer["ipBlock"]
+        address = ipaddress.ip_address(peer.address)
+        inside = address in ipaddress.ip_network(block["cidr"])
+        return inside and not any(
+            address in ipaddress.ip_network(e) for e in block.get("except", [])
+        )
+    if peer.labels is None:
+        return False
+    namespace = rule_peer.get("namespaceSelector")
+    if namespace is None and peer.namespace != OUR_NS:
+        return False  # a bare podSelector selects pods of the policy's own namespace
+    if namespace is not None and not _selects(
+        namespace.get("matchLabels", {}), peer.namespace or {}
+    ):
+        return False
+    pods = rule_peer.get("podSelector")
+    return pods is None or _selects(pods.get("matchLabels", {}), peer.labels)
+
+
+def _rule_allows(rule: Resource, key: str, peer: Peer, port: int) -> bool:
+    ports = rule.get("ports")
+    if ports is not None and not any(p["port"] == port and p["protocol"] == "TCP" for p in ports):
+        return False
+    peers = rule.get(key)
+    return peers is None or any(_peer_matches(p, peer) for p in peers)
+
+
+def _allowed(source: Peer, target: Peer, port: int) -> bool:
+    """Whether the policies let `source` open a TCP connection to `target`:`port` (each
+    end's own policies, where it is one of our pods)."""
+    if source.namespace == OUR_NS:
+        rules = [r for p in _policies_of(source, "Egress") for r in p["spec"].get("egress", [])]
+        if not any(_rule_allows(r, "to", target, port) for r in rules):
+            return False
+    if target.namespace == OUR_NS:
+        rules = [r for p in _policies_of(target, "Ingress") for r in p["spec"].get("ingress", [])]
+        if not any(_rule_allows(r, "from", source, port) for r in rules):
+            return False
+    return True
+
+
+def test_network_policies_deny_by_default_and_allow_exactly_the_design() -> None:
+    policies = _kind("NetworkPolicy")
+    deny = policies["default-deny"]["spec"]
+    assert deny == {"podSelector": {}, "policyTypes": ["Ingress", "Egress"]}
+    gateway, worker, adapter, vllm = (
+        Peer.pod(n) for n in ("gateway", "orchestrator", "search-adapter", "vllm")
+    )
+    ingress = Peer({"app.kubernetes.io/name": "ingress-nginx"}, INGRESS_NS)
+    prometheus = Peer({"app.kubernetes.io/name": "prometheus"}, MONITORING_NS)
+    stranger = Peer({"app": "anything"}, {"kubernetes.io/metadata.name": "default"})
+    redis, serpapi, internal = (
+        Peer(address="203.0.113.7"),
+        Peer(address="34.1.2.3"),
+        Peer(address="10.1.2.3"),
+    )
+    allowed = [
+        (ingress, gateway, 8080),
+        (ingress, adapter, 8089),  # the public listener: signed images
+        (worker, vllm, 8000),
+        (worker, adapter, 8090),
+        (gateway, redis, 6379),
+        (worker, redis, 6379),
+        (adapter, redis, 6379),
+        (adapter, serpapi, 443),
+        (vllm, serpapi, 443),  # the Hugging Face hub
+        *(
+            (prometheus, pod, port)
+            for pod, port in ((gateway, 8080), (worker, 8091), (adapter, 8090), (vllm, 8000))
+        ),
+    ]
+    denied = [
+        (ingress, adapter, 8090),  # the search API never faces the outside
+        (ingress, vllm, 8000),
+        (ingress, worker, 8091),
+        (gateway, adapter, 8090),
+        (gateway, vllm, 8000),
+        (adapter, vllm, 8000),
+        (vllm, adapter, 8090),
+        (stranger, adapter, 8090),
+        (stranger, adapter, 8089),
+        (stranger, vllm, 8000),
+        (stranger, gateway, 8080),
+        (adapter, internal, 443),  # no reaching inside over the SerpAPI rule
+        (gateway, serpapi, 443),
+        (worker, serpapi, 443),
+    ]
+    for source, target, port in allowed:
+        assert _allowed(source, target, port), (source, target, port)
+    for source, target, port in denied:
+        assert not _allowed(source, target, port), (source, target, port)
+    for name in _kind("Deployment"):  # every pod has policies of its own both ways
+        pod = Peer.pod(name)
+        assert len(_policies_of(pod, "Ingress")) >= 2 and len(_policies_of(pod, "Egress")) >= 3
+
+
+def test_the_ingress_exposes_the_gateway_and_the_signed_images_only() -> None:
+    (ingress,) = _kind("Ingress").values()
+    services = _kind("Service")
+    (rule,) = ingress["spec"]["rules"]
+    routes = {
+        path["path"]: (
+            path["backend"]["service"]["name"],
+            path["backend"]["service"]["port"]["name"],
+        )
+        for path in rule["http"]["paths"]
+    }
+    assert routes == {"/v1/images/": ("search-adapter-public", "public"), "/": ("gateway", "http")}
+    public = services["search-adapter-public"]["spec"]
+    assert [p["name"] for p in public["ports"]] == ["public"]
+    assert "hypereyes.io/metrics" not in services["search-adapter-public"]["metadata"]["labels"]
+    assert [p["name"] for p in services["search-adapter"]["spec"]["ports"]] == ["http"]
+    assert serves("hypereyes_search.public", "/v1/images/{token}")
+    config = _kind("ConfigMap")["hypereyes-config"]["data"]
+    assert config["PUBLIC_BASE_URL"] == f"https://{rule['host']}"
+    assert ingress["spec"]["tls"][0]["hosts"] == [rule["host"]]
+
+
+def test_internal_apis_get_the_service_token_and_keda_the_redis_user() -> None:
+    for name in ("orchestrator", "search-adapter"):
+        refs = [s["secretRef"]["name"] for s in _container(name)["envFrom"] if "secretRef" in s]
+        assert "hypereyes-service" in refs and "hypereyes-redis" in refs, name
+    for name in ("gateway", "orchestrator", "search-adapter"):
+        redis = [s["secretRef"] for s in _container(name)["envFrom"] if "secretRef" in s]
+        assert {"name": "hypereyes-redis"} in redis, f"{name}: the Redis Secret is required"
+    (token,) = [e for e in _container("vllm")["env"] if e["name"] == "HYPEREYES_SERVICE_TOKEN"]
+    assert token["valueFrom"]["secretKeyRef"] == {
+        "name": "hypereyes-service",
+        "key": "HYPEREYES_SERVICE_TOKEN",
+    }
+    (auth,) = _kind("TriggerAuthentication").values()
+    targets = {t["parameter"]: (t["name"], t["key"]) for t in auth["spec"]["secretTargetRef"]}
+    assert targets == {
+        "username": ("hypereyes-redis", "REDIS_USERNAME"),
+        "password": ("hypereyes-redis", "REDIS_PASSWORD"),
+    }
+    examples = _kind("Secret", _files()[SECRET_EXAMPLE])
+    assert {"REDIS_URL", "REDIS_USERNAME", "REDIS_PASSWORD"} <= set(
+        examples["hypereyes-redis"]["stringData"]
+    )
+    (scaled_object,) = _kind("ScaledObject").values()
+    for trigger in scaled_object["spec"]["triggers"]:
+        assert trigger["authenticationRef"] == {"name": auth["metadata"]["name"]}

@@ -70,3 +70,20 @@ def test_four_gpus_and_tracing(tmp_path: Path) -> None:
 def test_a_missing_model_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(AssertionError, match="set HYPEREYES_MODEL"):
         serve(tmp_path, HYPEREYES_MODEL="")
+
+
+def test_the_service_token_is_vllms_api_key_each_of_a_rotation(tmp_path: Path) -> None:
+    assert "--api-key" not in serve(tmp_path, HYPEREYES_MODEL="/models/hypereyes")
+    stand_in = tmp_path / "vllm"  # made by `serve` above
+    env = {
+        "PATH": os.environ["PATH"],
+        "VLLM_BIN": str(stand_in),
+        "HYPEREYES_MODEL": "/m",
+        "HYPEREYES_SERVICE_TOKEN": "hx-token-new-0123456789,hx-token-old-0123456789",
+    }
+    result = subprocess.run(
+        ["bash", str(SERVE)], env=env, capture_output=True, text=True, check=True
+    )
+    args = json.loads(result.stdout)
+    at = args.index("--api-key")
+    assert args[at + 1 : at + 3] == ["hx-token-new-0123456789", "hx-token-old-0123456789"]

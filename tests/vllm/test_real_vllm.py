@@ -26,7 +26,7 @@ from hypereyes_orchestrator.policy import PolicyClient
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_search.client import SearchClient
 from tests.policy_media import images_sent, spent
-from tests.procs import start_search_adapter
+from tests.procs import SERVICE_AUTH, SERVICE_TOKEN, start_search_adapter
 from tests.stack import stack
 
 # The first test pays for the session fixture — verifying the environment, building the
@@ -46,7 +46,9 @@ def serve(tmp: Path, *extra: str) -> Iterator[str]:
     pid_file, log_file = tmp / f"vllm-{port}.pid", tmp / f"vllm-{port}.log"
     began = time.monotonic()
     serve = ["bash", str(VLLM / "serve.sh"), "--port", str(port), "--pid-file", str(pid_file)]
-    subprocess.run([*serve, "--log-file", str(log_file), "--", *extra], check=True)
+    # Its OpenAI API needs the service token, as deploy/vllm/serve.sh sets it up.
+    flags = ["--api-key", SERVICE_TOKEN, *extra]
+    subprocess.run([*serve, "--log-file", str(log_file), "--", *flags], check=True)
     url = f"http://127.0.0.1:{port}"
     try:
 
@@ -219,7 +221,9 @@ async def test_streamed_usage_equals_the_plain_usage(vllm_url: str) -> None:
         "temperature": 0,
         "seed": 0,
     }
-    async with httpx.AsyncClient(base_url=vllm_url, timeout=60) as http:
+    async with httpx.AsyncClient(base_url=vllm_url, timeout=60, headers=SERVICE_AUTH) as http:
+        refused = await http.post("/v1/chat/completions", json=body, headers={"Authorization": ""})
+        assert refused.status_code == 401  # vLLM's --api-key, as the service token
         plain = (await http.post("/v1/chat/completions", json=body)).json()["usage"]
         streamed = None
         stream_body = {**body, "stream": True, "stream_options": {"include_usage": True}}

@@ -19,6 +19,12 @@ def main(argv: list[str] | None = None) -> None:
     defaults = Ports()
     up_parser.add_argument("--search-port", type=int, default=defaults.search)
     up_parser.add_argument(
+        "--search-public-port",
+        type=int,
+        default=defaults.search_public,
+        help="the search adapter's public listener (signed images, for SerpAPI)",
+    )
+    up_parser.add_argument(
         "--policy-port", type=int, default=defaults.policy, help="policy-sim's (unless POLICY_URL)"
     )
     up_parser.add_argument("--worker-port", type=int, default=defaults.worker)
@@ -47,7 +53,13 @@ def main(argv: list[str] | None = None) -> None:
     evaluate.add_parser(commands)
     args = parser.parse_args(argv)
     if args.command == "up":
-        ports = Ports(args.search_port, args.policy_port, args.worker_port, args.gateway_port)
+        ports = Ports(
+            args.search_port,
+            args.search_public_port,
+            args.policy_port,
+            args.worker_port,
+            args.gateway_port,
+        )
         up(args.host, ports, workers=args.workers, gateway_workers=args.gateway_workers)
         return
     if args.command == "eval":

@@ -88,6 +88,8 @@ class _Service:
     port_flag: str
     env: tuple[tuple[str, str], ...] = ()
     """Its own settings, on top of those every service gets."""
+    also: tuple[tuple[int, str], ...] = ()
+    """Further ports it listens on, and the flag that moves each."""
 
 
 def _start(service: _Service, host: str, env: dict[str, str]) -> Process:
@@ -108,6 +110,7 @@ def _start(service: _Service, host: str, env: dict[str, str]) -> Process:
 @dataclass(frozen=True)
 class Ports:
     search: int = 8090
+    search_public: int = 8089
     policy: int = 8000
     worker: int = 8091
     gateway: int = 8080
@@ -118,8 +121,23 @@ def up(host: str, ports: Ports, *, workers: int = 1, gateway_workers: int = 1) -
     (each its own process: runs spread over them through the one Redis stream) and
     `gateway_workers` gateway processes on `ports.gateway`."""
     search_port, policy_port = ports.search, ports.policy
+    public_port = ports.search_public
     services = [
-        _Service("search adapter", "hypereyes_search", search_port, "/readyz", "--search-port")
+        _Service(
+            "search adapter",
+            "hypereyes_search",
+            search_port,
+            "/readyz",
+            "--search-port",
+            env=(
+                ("SEARCH_PUBLIC_PORT", str(public_port)),
+                (
+                    "PUBLIC_BASE_URL",
+                    os.environ.get("PUBLIC_BASE_URL", f"http://{host}:{public_port}"),
+                ),
+            ),
+            also=((public_port, "--search-public-port"),),
+        )
     ]
     policy_url = os.environ.get("POLICY_URL")
     if not policy_url:
@@ -150,16 +168,24 @@ def up(host: str, ports: Ports, *, workers: int = 1, gateway_workers: int = 1) -
         ),
     ]
     for service in services:
-        if not port_is_free(host, service.port):
-            raise SystemExit(
-                f"hypereyes up: port {service.port} on {host} is taken; stop what uses it "
-                f"or choose another with {service.port_flag}"
-            )
+        for port, flag in ((service.port, service.port_flag), *service.also):
+            if not port_is_free(host, port):
+                raise SystemExit(
+                    f"hypereyes up: port {port} on {host} is taken; stop what uses it "
+                    f"or choose another with {flag}"
+                )
     with _redis(os.environ.get("REDIS_URL")) as redis_url:
         children: list[Process] = []
         try:
             search_url = f"http://{host}:{search_port}"
-            env = {"REDIS_URL": redis_url, "POLICY_URL": policy_url, "SEARCH_URL": search_url}
+            env = {
+                "REDIS_URL": redis_url,
+                "POLICY_URL": policy_url,
+                "SEARCH_URL": search_url,
+                # One token for this stack's services: what they send each other.
+                "HYPEREYES_SERVICE_TOKEN": os.environ.get("HYPEREYES_SERVICE_TOKEN")
+                or secrets.token_urlsafe(32),
+            }
             key = None if os.environ.get("HYPEREYES_API_KEYS") else dev_key()
             if key is not None:
                 env["HYPEREYES_API_KEYS"] = hashlib.sha256(key.encode()).hexdigest()

@@ -28,7 +28,7 @@ import httpx
 from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
 from hypereyes_search.api import SearchRequest
 from hypereyes_search.client import SearchClient, text
-from tests.procs import start_fake_serpapi, start_search_adapter
+from tests.procs import SERVICE_AUTH, start_fake_serpapi, start_search_adapter
 
 CAP = 64
 
@@ -53,7 +53,7 @@ async def cache_hits(url: str, pid: int, batch: int, clients: int, seconds: floa
     ]
     timings: list[float] = []
     deadline = time.perf_counter() + seconds
-    headers = {"content-type": "application/json"}
+    headers = {"content-type": "application/json", **SERVICE_AUTH}
 
     async def worker(http: aiohttp.ClientSession, offset: int) -> None:
         i = offset

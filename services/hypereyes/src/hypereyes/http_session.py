@@ -10,11 +10,15 @@ import aiohttp
 
 
 class HttpSession:
-    """`limit`: connections at once (0: no limit); requests past it wait for one."""
+    """`limit`: connections at once (0: no limit); requests past it wait for one.
+    `headers`: sent with every request (a service token)."""
 
-    def __init__(self, *, limit: int, timeout: aiohttp.ClientTimeout) -> None:
+    def __init__(
+        self, *, limit: int, timeout: aiohttp.ClientTimeout, headers: dict[str, str] | None = None
+    ) -> None:
         self._limit = limit
         self._timeout = timeout
+        self._headers = headers
         self._session: aiohttp.ClientSession | None = None
 
     def __call__(self) -> aiohttp.ClientSession:
@@ -22,6 +26,7 @@ class HttpSession:
             self._session = aiohttp.ClientSession(
                 connector=aiohttp.TCPConnector(limit=self._limit, limit_per_host=0),
                 timeout=self._timeout,
+                headers=self._headers,
                 trust_env=False,
             )
         return self._session

@@ -14,11 +14,18 @@ import random
 from collections.abc import AsyncIterator
 from typing import Any
 
+import redis
 from redis.asyncio import BlockingConnectionPool, ConnectionPool, Redis, RedisCluster
 from redis.asyncio.cluster import ClusterPipeline
 from redis.asyncio.retry import Retry
 from redis.backoff import NoBackoff
-from redis.exceptions import ConnectionError
+from redis.exceptions import (
+    AuthenticationError,
+    ConnectionError,
+    NoPermissionError,
+    RedisError,
+    ResponseError,
+)
 
 from hypereyes.settings import ServiceSettings
 
@@ -58,6 +65,35 @@ def create_redis(settings: ServiceSettings, *, name: str | None = None) -> Redis
         settings.REDIS_URL, timeout=settings.REDIS_POOL_TIMEOUT_S, **common
     )
     return Redis(connection_pool=pool)
+
+
+class RedisAccessDenied(Exception):
+    """Redis refused `REDIS_URL`'s credentials: a configuration error, not an outage."""
+
+
+def check_access(settings: ServiceSettings) -> str | None:
+    """At start: RedisAccessDenied when Redis refuses the URL's password or ACL user (a
+    service would otherwise start and fail every request); else None, or why Redis could
+    not be reached now (an outage the service rides out: it retries). No message holds
+    the password."""
+    client = redis.Redis.from_url(
+        settings.REDIS_URL,
+        socket_timeout=settings.REDIS_SOCKET_TIMEOUT_S,
+        socket_connect_timeout=settings.REDIS_SOCKET_TIMEOUT_S,
+    )
+    user = client.connection_pool.connection_kwargs.get("username") or "default"
+    try:
+        client.ping()
+    except (AuthenticationError, NoPermissionError, ResponseError) as exc:
+        raise RedisAccessDenied(
+            f"Redis refused REDIS_URL's credentials (user {user!r}): {exc}; check the "
+            "password (or the ACL user and its permissions) in REDIS_URL"
+        ) from None
+    except RedisError as exc:
+        return f"Redis is not reachable yet ({type(exc).__name__}); the service retries"
+    finally:
+        client.close()
+    return None
 
 
 _HOLDING: contextvars.ContextVar[bool] = contextvars.ContextVar("hx_redis_holding", default=False)

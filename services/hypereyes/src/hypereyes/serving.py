@@ -1,11 +1,14 @@
 """One way to start a service: `python -m <package> [--host H] [--port P]`."""
 
 import argparse
+import asyncio
 import gc
+import logging
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from types import FrameType
 from typing import Any, Generic, TypeVar
 
 import uvicorn
@@ -14,10 +17,21 @@ from pydantic import ValidationError
 from uvicorn.config import STARTUP_FAILURE
 
 from hypereyes import multiprocess
+from hypereyes.redis_client import RedisAccessDenied, check_access
 from hypereyes.settings import ServiceSettings
 from hypereyes.telemetry import setup_logging, setup_tracing
 
 S = TypeVar("S", bound=ServiceSettings)
+
+
+@dataclass(frozen=True)
+class Listener:
+    """A further port of a service's process, and the app it serves."""
+
+    app: FastAPI
+    host: str
+    port: int
+
 
 KEEP_ALIVE_S = 75
 """How long an idle connection is kept open: longer than the clients and load balancers in
@@ -33,6 +47,10 @@ class Service(Generic[S]):
     default). With more than one, uvicorn's supervisor keeps them (restarting one that
     dies), each builds the app with `app` — the factory `<package>.__main__:app` must
     name — and their metrics are served as one (`hypereyes.multiprocess`).
+
+    `listeners` are further ports the process serves beside its own, each with an app of
+    its own made with the main one (sharing its state, started and stopped with it): the
+    search adapter's public listener, which answers signed images and nothing else.
     """
 
     package: str
@@ -40,6 +58,9 @@ class Service(Generic[S]):
     create_app: Callable[[S], FastAPI]
     startup_errors: tuple[type[Exception], ...] = ()
     processes: Callable[[S], int] = lambda settings: 1
+    listeners: Callable[[S, FastAPI], Sequence[Listener]] = lambda settings, app: ()
+    uses_redis: bool = True
+    """Whether it reaches Redis: then credentials Redis refuses stop its start."""
 
     def serve(self) -> None:
         """Read flags and the environment, set up logging and tracing, build the app, run
@@ -56,9 +77,15 @@ class Service(Generic[S]):
         except ValidationError as exc:
             sys.exit(f"invalid configuration: {exc}")
         setup_logging(settings.LOG_LEVEL)
+        if self.uses_redis:
+            self._check_redis(settings)
         processes = self.processes(settings)
         if processes == 1:
-            _run(self._build(settings), settings)
+            try:
+                app = self._build(settings)
+            except self.startup_errors as exc:
+                sys.exit(f"{self.package}: {exc}")
+            _run(app, settings, listeners=self.listeners(settings, app))
             return
         try:
             self.create_app(settings)  # a bad setting stops the start here, not in each worker
@@ -68,6 +95,14 @@ class Service(Generic[S]):
         os.environ |= {"HOST": settings.HOST, "PORT": str(settings.PORT)}
         with multiprocess.shared_samples():
             _run(f"{self.package}.__main__:app", settings, factory=True, workers=processes)
+
+    def _check_redis(self, settings: S) -> None:
+        try:
+            unreachable = check_access(settings)
+        except RedisAccessDenied as exc:
+            sys.exit(f"{self.package}: {exc}")
+        if unreachable:
+            logging.getLogger(self.package).warning("%s", unreachable)
 
     def app(self) -> FastAPI:
         """The app of one of the service's processes, from the environment its supervisor
@@ -91,13 +126,53 @@ class Service(Generic[S]):
         return app
 
 
-def _run(app: FastAPI | str, settings: ServiceSettings, **processes: Any) -> None:
-    uvicorn.run(
-        app,
-        host=settings.HOST,
-        port=settings.PORT,
-        log_level=settings.LOG_LEVEL.lower(),
-        access_log=False,
-        timeout_keep_alive=KEEP_ALIVE_S,
-        **processes,
-    )
+def _run(
+    app: FastAPI | str,
+    settings: ServiceSettings,
+    listeners: Sequence[Listener] = (),
+    **processes: Any,
+) -> None:
+    options: dict[str, Any] = {
+        "host": settings.HOST,
+        "port": settings.PORT,
+        "log_level": settings.LOG_LEVEL.lower(),
+        "access_log": False,
+        "timeout_keep_alive": KEEP_ALIVE_S,
+    }
+    if not listeners:
+        uvicorn.run(app, **options, **processes)
+        return
+    others = [
+        uvicorn.Server(
+            # No lifespan: the main app's owns what they share.
+            uvicorn.Config(listener.app, **options | _at(listener), lifespan="off")
+        )
+        for listener in listeners
+    ]
+    main = _Main(uvicorn.Config(app, **options), others)
+    with asyncio.Runner(loop_factory=main.config.get_loop_factory()) as runner:
+        runner.run(_serve_all(main, others))
+    if not main.started:
+        sys.exit(STARTUP_FAILURE)
+
+
+def _at(listener: Listener) -> dict[str, Any]:
+    return {"host": listener.host, "port": listener.port}
+
+
+class _Main(uvicorn.Server):
+    """The main listener's server: the signal that stops it (SIGTERM) stops the others."""
+
+    def __init__(self, config: uvicorn.Config, others: Sequence[uvicorn.Server]) -> None:
+        super().__init__(config)
+        self._others = others
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        super().handle_exit(sig, frame)
+        for other in self._others:
+            other.should_exit = True
+
+
+async def _serve_all(main: uvicorn.Server, others: Sequence[uvicorn.Server]) -> None:
+    # Only `serve` takes the signals; the others run uvicorn's loop without (`_serve`).
+    await asyncio.gather(main.serve(), *(other._serve() for other in others))

@@ -2,8 +2,10 @@
 
 from typing import Annotated, Any, Self
 
-from pydantic import Field
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from hypereyes.service_token import check_tokens
 
 
 class ServiceSettings(BaseSettings):
@@ -36,6 +38,26 @@ class ServiceSettings(BaseSettings):
     OTEL_SERVICE_NAME: str | None = Field(
         None, description="Service name on spans (default: the service's own name)."
     )
+
+    HYPEREYES_SERVICE_TOKEN: SecretStr | None = Field(
+        None,
+        description="Bearer token between our services (internal APIs require it); during a "
+        "rotation several, comma-separated: the first is sent, every one accepted.",
+    )
+
+    @field_validator("HYPEREYES_SERVICE_TOKEN")
+    @classmethod
+    def _check_tokens(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is None or not value.get_secret_value():  # empty: not set (as compose's)
+            return None
+        check_tokens(value.get_secret_value())
+        return value
+
+    @property
+    def service_token(self) -> str | None:
+        """The token this service sends to the others (the first configured)."""
+        token = self.HYPEREYES_SERVICE_TOKEN
+        return check_tokens(token.get_secret_value())[0] if token else None
 
     @classmethod
     def from_env(cls, **overrides: Any) -> Self:

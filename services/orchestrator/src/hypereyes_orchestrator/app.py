@@ -26,7 +26,7 @@ log = logging.getLogger("hypereyes_orchestrator")
 def create_app(settings: OrchestratorSettings) -> FastAPI:
     redis = create_redis(settings, name="hypereyes-orchestrator")
     policy = PolicyClient(settings)
-    search = SearchClient(settings.SEARCH_URL)
+    search = SearchClient(settings.SEARCH_URL, token=settings.service_token)
     worker = Worker(settings, redis, Engine(policy, search))
 
     @asynccontextmanager

@@ -33,7 +33,7 @@ async def _run(
     args: argparse.Namespace, settings: OrchestratorSettings, images: list[bytes]
 ) -> RunResult:
     policy = PolicyClient(settings)
-    async with SearchClient(settings.SEARCH_URL) as search:
+    async with SearchClient(settings.SEARCH_URL, token=settings.service_token) as search:
         try:
             return await Engine(policy, search).run(args.question, images, _options(args))
         finally:

@@ -21,6 +21,7 @@ from hypereyes.http_session import HttpSession
 from hypereyes.openai_chat import ChatCompletion, OpenAIErrorResponse, StructuredOutputs
 from hypereyes.protocol.actions import clean_text
 from hypereyes.protocol.constraints import actions, answer_only
+from hypereyes.service_token import bearer
 from hypereyes_orchestrator import metrics
 from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.settings import OrchestratorSettings
@@ -69,6 +70,7 @@ class PolicyClient:
         self._http = HttpSession(
             limit=settings.POLICY_MAX_CONNECTIONS,
             timeout=aiohttp.ClientTimeout(sock_connect=timeout_s, sock_read=timeout_s),
+            headers=bearer(settings.service_token),
         )
 
     @property

@@ -6,5 +6,9 @@ from hypereyes_policy_sim.settings import SimSettings
 
 if __name__ == "__main__":
     Service(
-        "hypereyes_policy_sim", SimSettings, create_app, startup_errors=(ValueError, OSError)
+        "hypereyes_policy_sim",
+        SimSettings,
+        create_app,
+        startup_errors=(ValueError, OSError),
+        uses_redis=False,
     ).serve()

@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 
 from hypereyes.errors import describe_location
 from hypereyes.openai_chat import ModelCard, ModelList, VLLMChatRequest
+from hypereyes.service_token import ServiceAuth, ServiceTokenMissing
 from hypereyes.telemetry import mount_metrics
 from hypereyes_policy_sim import __version__
 from hypereyes_policy_sim.api import ErrorResponse, Faults
@@ -23,12 +24,18 @@ def _error(status: int, message: str, type: str = "BadRequestError") -> JSONResp
 
 
 def create_app(settings: SimSettings) -> FastAPI:
+    """Raises ServiceTokenMissing without a service token: like vLLM's `--api-key`, every
+    route but health and metrics needs it."""
+    if settings.HYPEREYES_SERVICE_TOKEN is None:
+        raise ServiceTokenMissing("policy simulator")
     simulator = Simulator(settings)
     app = FastAPI(
         title="HyperEyes policy simulator",
         version=__version__,
         summary="vLLM's OpenAI API answered by a scripted or heuristic policy: not a model.",
     )
+    tokens = settings.HYPEREYES_SERVICE_TOKEN.get_secret_value()
+    app.add_middleware(ServiceAuth, tokens=tokens, service="policy simulator")
     mount_metrics(app)
 
     @app.exception_handler(RequestValidationError)

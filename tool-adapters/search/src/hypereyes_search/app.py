@@ -1,4 +1,5 @@
-"""The search adapter's HTTP app: `POST /v1/search`, `GET /v1/images/{token}`, health, metrics."""
+"""The search adapter's HTTP apps: the internal one (`POST /v1/search`, behind the service
+token; health, metrics) and the public listener's (`hypereyes_search.public`)."""
 
 import gc
 import logging
@@ -17,6 +18,7 @@ from hypereyes.body_limit import BodySizeLimit
 from hypereyes.errors import ErrorResponse, error_response, install_error_handlers
 from hypereyes.imagestore import ImageStore
 from hypereyes.redis_client import RedisClient, create_redis
+from hypereyes.service_token import ServiceAuth, ServiceTokenMissing
 from hypereyes.telemetry import mount_metrics
 from hypereyes_search import __version__, metrics
 from hypereyes_search.api import SearchRequest, SearchResponse
@@ -25,9 +27,10 @@ from hypereyes_search.backends.local import LocalBackend
 from hypereyes_search.backends.serpapi import SerpApiBackend
 from hypereyes_search.cache import SearchCache
 from hypereyes_search.limiter import InflightLimiter
+from hypereyes_search.public import create_public_app
 from hypereyes_search.service import InvalidEntry, SearchService
 from hypereyes_search.settings import SearchSettings
-from hypereyes_search.signing import ImageURLSigner, InvalidToken
+from hypereyes_search.signing import ImageURLSigner
 from hypereyes_search.singleflight import SingleFlight
 
 log = logging.getLogger("hypereyes_search")
@@ -99,6 +102,10 @@ def _build(settings: SearchSettings) -> _State:
 
 
 def create_app(settings: SearchSettings) -> FastAPI:
+    """The internal app; `app.state.public_app` is the public listener's, over the same
+    state (serve it on `SEARCH_PUBLIC_PORT`). Raises ServiceTokenMissing without a token."""
+    if settings.HYPEREYES_SERVICE_TOKEN is None:
+        raise ServiceTokenMissing("search adapter")
     state = _build(settings)
 
     @asynccontextmanager
@@ -126,6 +133,9 @@ def create_app(settings: SearchSettings) -> FastAPI:
     # Not FastAPI's `max_body_size`: its 413 is plain text ("Content Too Large") when
     # Content-Length is over, and says no limit; ours is the JSON error body with it.
     app.add_middleware(BodySizeLimit, max_bytes=settings.SEARCH_MAX_BODY_BYTES)
+    tokens = settings.HYPEREYES_SERVICE_TOKEN.get_secret_value()
+    app.add_middleware(ServiceAuth, tokens=tokens, service="search adapter")
+    app.state.public_app = create_public_app(state.signer, state.images)
     install_error_handlers(app)
     mount_metrics(app)
     errors: dict[int | str, dict[str, Any]] = {
@@ -155,29 +165,6 @@ def create_app(settings: SearchSettings) -> FastAPI:
             # Serialized here: FastAPI would validate the model once more on the way out.
             return Response(response.model_dump_json(), media_type="application/json")
 
-    @app.get(
-        "/v1/images/{token}",
-        responses={404: {"model": ErrorResponse}, 503: {"model": ErrorResponse}},
-    )
-    async def image(token: str) -> Response:
-        """A stored image, for a search engine that fetches by URL; the link expires."""
-        gone = "no such image: the link is invalid or has expired"
-        try:
-            sha = state.signer.verify(token)
-        except InvalidToken:
-            return error_response(404, gone)
-        try:
-            data = await state.images.get(sha)
-        except RedisError as exc:  # found by the campaign: a 500 while Redis restarted
-            return error_response(
-                503,
-                f"the adapter's Redis is unavailable ({type(exc).__name__}); retry later",
-                headers={"Retry-After": "1"},
-            )
-        if data is None:
-            return error_response(404, gone)
-        return Response(data, media_type=_media_type(data), headers={"Cache-Control": "private"})
-
     @app.get("/healthz")
     async def healthz() -> dict[str, str]:
         return {"status": "ok"}
@@ -191,11 +178,3 @@ def create_app(settings: SearchSettings) -> FastAPI:
         return JSONResponse({"status": "ready", "backend": state.backend.name})
 
     return app
-
-
-def _media_type(data: bytes) -> str:
-    if data.startswith(b"\xff\xd8"):
-        return "image/jpeg"
-    if data.startswith(b"\x89PNG"):
-        return "image/png"
-    return "application/octet-stream"

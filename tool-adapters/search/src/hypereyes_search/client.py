@@ -25,6 +25,7 @@ from tenacity import (
 )
 
 from hypereyes.http_session import HttpSession
+from hypereyes.service_token import bearer, outgoing
 from hypereyes_search.api import (
     CacheControl,
     Entry,
@@ -72,11 +73,18 @@ RETRY_BACKOFF_S = 0.2
 
 class SearchClient:
     """`timeout_s` bounds a whole batch; keep it above the adapter's worst case per entry
-    (queue wait + every SerpAPI attempt and backoff: about 155 s with the defaults)."""
+    (queue wait + every SerpAPI attempt and backoff: about 155 s with the defaults).
+    `token`: the service token sent (default: the first of `HYPEREYES_SERVICE_TOKEN`)."""
 
-    def __init__(self, base_url: str, *, timeout_s: float = 300.0) -> None:
+    def __init__(
+        self, base_url: str, *, timeout_s: float = 300.0, token: str | None = None
+    ) -> None:
         self._url = f"{base_url.rstrip('/')}/v1/search"
-        self._http = HttpSession(limit=CONNECTIONS, timeout=aiohttp.ClientTimeout(total=timeout_s))
+        self._http = HttpSession(
+            limit=CONNECTIONS,
+            timeout=aiohttp.ClientTimeout(total=timeout_s),
+            headers=bearer(token or outgoing()),
+        )
 
     async def search(
         self, entries: Sequence[Entry], *, top_k: int = 3, cache: CacheControl | None = None

@@ -61,3 +61,10 @@ QUEUE_WAIT = Histogram(
 BREAKER_OPEN = Gauge(
     "hypereyes_search_breaker_open", "1 while the backend's circuit breaker is open.", ["backend"]
 )
+PUBLIC_REQUESTS = Counter(
+    "hypereyes_search_public_requests_total",
+    "Requests to the public listener, by outcome: served (a signed image), invalid (a "
+    "forged, tampered or expired link), expired (the image left Redis), unavailable (Redis "
+    "down), not_found (any other path or method).",
+    ["outcome"],
+)

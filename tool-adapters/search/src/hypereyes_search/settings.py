@@ -60,8 +60,18 @@ class SearchSettings(ServiceSettings):
     SEARCH_URL_SIGNING_KEY: Annotated[SecretStr, Field(min_length=16)] | None = Field(
         None, description="HMAC key of image URLs (≥ 16 characters); the same on every replica."
     )
+    SEARCH_PUBLIC_PORT: Annotated[int, Field(ge=1, le=65535)] = Field(
+        8089,
+        description="Port of the public listener: signed image links (`GET /v1/images/…`) "
+        "and nothing else, for SerpAPI to fetch crops from.",
+    )
+    SEARCH_PUBLIC_HOST: str | None = Field(
+        None, description="Interface of the public listener (default: HOST)."
+    )
     PUBLIC_BASE_URL: str | None = Field(
-        None, description="Base URL where SerpAPI reaches this adapter's /v1/images."
+        None,
+        description="Base URL where SerpAPI reaches the public listener (default: its own "
+        "address, reachable only where that is public).",
     )
     SERPAPI_API_KEY: Annotated[SecretStr, Field(min_length=1)] | None = Field(
         None, description="SerpAPI key."
@@ -91,6 +101,8 @@ class SearchSettings(ServiceSettings):
     def _check_backend(self) -> "SearchSettings":
         if self.backend == "serpapi" and self.SERPAPI_API_KEY is None:
             raise ValueError("SEARCH_BACKEND=serpapi needs SERPAPI_API_KEY")
+        if self.SEARCH_PUBLIC_PORT == self.PORT:
+            raise ValueError("SEARCH_PUBLIC_PORT must differ from PORT (the internal listener)")
         return self
 
     @property
@@ -114,4 +126,5 @@ class SearchSettings(ServiceSettings):
 
     @property
     def public_base_url(self) -> str:
-        return (self.PUBLIC_BASE_URL or f"http://{self.HOST}:{self.PORT}").rstrip("/")
+        host = self.SEARCH_PUBLIC_HOST or self.HOST
+        return (self.PUBLIC_BASE_URL or f"http://{host}:{self.SEARCH_PUBLIC_PORT}").rstrip("/")
