@@ -108,6 +108,7 @@ def test_search_needs_the_service_token_and_accepts_each_of_a_rotation(
     for token in (new, SERVICE_TOKEN):  # the new one and the one being retired
         auth = {"Authorization": f"Bearer {token}"}
         assert httpx.post(f"{url}/v1/search", json=body, headers=auth).status_code == 200
+    assert list(redis_sync.scan_iter("hx:search:*")) != []  # searched, and cached, now
     for open_path in ("/healthz", "/readyz", "/metrics"):
         assert httpx.get(f"{url}{open_path}").status_code == 200
     metrics = httpx.get(f"{url}/metrics").text
@@ -153,14 +154,17 @@ def _run_briefly(module: str, env: dict[str, str]) -> subprocess.CompletedProces
 
 class AclRedis:
     """redis-server demanding the `hypereyes` ACL user (the default user off), optionally
-    over TLS only, its configuration given on stdin (no password in its command line)."""
+    over TLS only; or, `requirepass`, the default user with a password (Redis's older
+    way). Its configuration is a file (no password in its command line)."""
 
-    def __init__(self, folder: Path, *, tls: bool = False) -> None:
+    def __init__(self, folder: Path, *, tls: bool = False, requirepass: bool = False) -> None:
         self.port = free_port()
         self.folder = folder
         self.tls = tls
+        self.user = "default" if requirepass else "hypereyes"
         folder.mkdir(parents=True, exist_ok=True)
-        lines = [_acl(PASSWORD), "user default off", f"dir {folder}", "save ''", "bind 127.0.0.1"]
+        users = [f"requirepass {PASSWORD}"] if requirepass else [_acl(PASSWORD), "user default off"]
+        lines = [*users, f"dir {folder}", "save ''", "bind 127.0.0.1"]
         if tls:
             self.ca = _certificates(folder)
             lines += [
@@ -179,7 +183,8 @@ class AclRedis:
     def url(self, password: str = PASSWORD) -> str:
         scheme = "rediss" if self.tls else "redis"
         query = f"?ssl_ca_certs={self.ca}" if self.tls else ""
-        return f"{scheme}://hypereyes:{password}@127.0.0.1:{self.port}/0{query}"
+        user = "" if self.user == "default" else self.user
+        return f"{scheme}://{user}:{password}@127.0.0.1:{self.port}/0{query}"
 
     def start(self) -> Process:
         proc = Process("redis", ["redis-server", str(self.folder / "redis.conf")])
@@ -212,9 +217,10 @@ def _certificates(folder: Path) -> Path:
     return folder / "ca.crt"
 
 
-@pytest.fixture(params=[False, True], ids=["password", "tls"])
+@pytest.fixture(params=["acl", "acl-tls", "requirepass"])
 def acl_redis(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[AclRedis]:
-    server = AclRedis(tmp_path / "redis", tls=request.param)
+    kind = request.param
+    server = AclRedis(tmp_path / "redis", tls=kind == "acl-tls", requirepass=kind == "requirepass")
     proc = server.start()
     try:
         yield server
@@ -253,7 +259,7 @@ def test_refused_redis_credentials_stop_a_service_at_start(acl_redis: AclRedis) 
         env = {"REDIS_URL": wrong, "HYPEREYES_API_KEYS": "0" * 64}
         done = _run_briefly(module, env)
         assert done.returncode != 0, module
-        assert "Redis refused REDIS_URL's credentials (user 'hypereyes')" in done.stderr, (
+        assert f"Redis refused REDIS_URL's credentials (user {acl_redis.user!r})" in done.stderr, (
             module,
             done.stderr,
         )

@@ -111,11 +111,12 @@ def create_app(settings: SearchSettings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         log.info(
-            "search adapter %s: backend=%s cache=%s max_inflight=%d",
+            "search adapter %s: backend=%s cache=%s max_inflight=%d public=%s",
             __version__,
             state.backend.name,
             settings.SEARCH_CACHE_MODE,
             settings.SEARCH_MAX_INFLIGHT,
+            settings.public_base_url,
         )
         # Objects from start-up (indexes, schemas) live forever: keep them out of GC scans.
         gc.freeze()
