@@ -44,12 +44,14 @@ ALERTS = {
     "PolicyUnavailable",
     "GatewayErrors",
     "RunsFailing",
+    "ServiceTokenRefused",
 }
 METRICS_MODULES = (
     "hypereyes_gateway.metrics",
     "hypereyes_orchestrator.metrics",
     "hypereyes_search.metrics",
     "hypereyes_policy_sim.metrics",
+    "hypereyes.service_token",  # every internal API's
 )
 #: Labels Prometheus adds to every scraped series, and `server` of job policy.
 TARGET_LABELS = {"job", "instance", "server"}

@@ -238,3 +238,20 @@ groups:
             policy container (docker compose ps/logs policy-sim or vllm: out of GPU memory, a
             model still loading), at its /health, and at the workers' POLICY_URL and
             POLICY_MODEL.
+
+  - name: hypereyes-security
+    rules:
+      - alert: ServiceTokenRefused
+        expr: sum by (job) (increase(hypereyes_service_auth_refused_total[5m])) > 0
+        labels:
+          severity: warning
+          service: security
+        annotations:
+          summary: "{{ $labels.job }} refused {{ $value | humanize }} calls without a valid service token"
+          description: >-
+            In the last 5 minutes {{ $labels.job }} refused calls to its internal API for a
+            missing or wrong service token (hypereyes_service_auth_refused_total by reason).
+            Our own services send it, so either one of them has a different
+            HYPEREYES_SERVICE_TOKEN (a rotation half done: see docs/security.md) or something
+            else inside the network is calling the search API or the policy. Compare the
+            token on every pod, and look at the NetworkPolicies.

@@ -336,3 +336,35 @@ tests:
       - alertname: PolicyUnavailable
         eval_time: 12m
         exp_alerts: []
+
+  # --- ServiceTokenRefused --------------------------------------------------------------
+  - name: ServiceTokenRefused — a caller without the token, then quiet again
+    interval: 1m
+    input_series:
+      - series: 'hypereyes_service_auth_refused_total{job="search-adapter",instance="a",reason="missing"}'
+        values: '0x5 3x15'
+      - series: 'hypereyes_service_auth_refused_total{job="search-adapter",instance="b",reason="wrong"}'
+        values: '0x20'
+    alert_rule_test:
+      - alertname: ServiceTokenRefused
+        eval_time: 4m
+        exp_alerts: []
+      - alertname: ServiceTokenRefused
+        eval_time: 8m
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              service: security
+              job: search-adapter
+            exp_annotations:
+              summary: "search-adapter refused 3 calls without a valid service token"
+              description: >-
+                In the last 5 minutes search-adapter refused calls to its internal API for a
+                missing or wrong service token (hypereyes_service_auth_refused_total by reason).
+                Our own services send it, so either one of them has a different
+                HYPEREYES_SERVICE_TOKEN (a rotation half done: see docs/security.md) or something
+                else inside the network is calling the search API or the policy. Compare the
+                token on every pod, and look at the NetworkPolicies.
+      - alertname: ServiceTokenRefused
+        eval_time: 15m
+        exp_alerts: []
