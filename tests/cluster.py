@@ -6,7 +6,7 @@ fsynced every second), and a node killed and started again rejoins with its slot
 import contextlib
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import redis
@@ -20,8 +20,20 @@ SLOTS = 16384
 class ClusterServers:
     """`primaries` nodes in `folder`; `url` reaches the cluster through its first node."""
 
-    def __init__(self, folder: Path, primaries: int = 3, log_dir: Path | None = None) -> None:
+    def __init__(
+        self,
+        folder: Path,
+        primaries: int = 3,
+        log_dir: Path | None = None,
+        *,
+        node_args: Sequence[str] = (),
+        admin_password: str | None = None,
+    ) -> None:
+        """`node_args`: more of redis-server's flags for every node (ACL users);
+        `admin_password`: the default user's, which forms the cluster."""
         self.folder = folder
+        self.node_args = list(node_args)
+        self.admin_password = admin_password
         self.log_dir = log_dir
         self.ports = [free_port() for _ in range(primaries)]
         # Each bus on a free port of its own: by default it is the port + 10000, past
@@ -37,7 +49,10 @@ class ClusterServers:
         for port, bus in zip(self.ports, self.buses, strict=True):
             if port not in self._procs or not self._procs[port].alive():
                 self._procs[port] = self._node(port, bus)
-        clients = [redis.Redis(host="127.0.0.1", port=port) for port in self.ports]
+        clients = [
+            redis.Redis(host="127.0.0.1", port=port, password=self.admin_password)
+            for port in self.ports
+        ]
         try:
             for port, client in zip(self.ports, clients, strict=True):
                 wait_until(self._pings(port, client), timeout_s=15, what="a cluster node")
@@ -81,7 +96,7 @@ class ClusterServers:
         argv += ["--cluster-enabled", "yes", "--cluster-config-file", "nodes.conf"]
         argv += ["--cluster-port", str(bus), "--cluster-node-timeout", "2000"]
         # A node down takes only its own slots' keys with it, not the whole cluster's.
-        argv += ["--cluster-require-full-coverage", "no"]
+        argv += ["--cluster-require-full-coverage", "no", *self.node_args]
         return Process(f"redis-cluster-{port}", argv, log_dir=self.log_dir)
 
     def _pings(self, port: int, client: redis.Redis) -> Callable[[], bool]:

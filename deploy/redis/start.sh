@@ -14,7 +14,7 @@ umask 077
 conf=/tmp/hypereyes-redis.conf
 cat > "$conf" <<CONF
 user default off
-user hypereyes on >${REDIS_PASSWORD} resetkeys ~hx:* resetchannels &hx:* -@all +@read +@write +@stream +@scripting +@pubsub +@transaction +@connection +@fast -@dangerous +info
+user hypereyes on >${REDIS_PASSWORD} resetkeys ~hx:* resetchannels &hx:* -@all +@read +@write +@stream +@scripting +@pubsub +@transaction +@connection +@fast -@dangerous +info +cluster|slots +cluster|shards
 CONF
 # Every write in the append-only file, fsynced each second (a crash loses at most about a
 # second); a snapshot as well, every minute with 1,000 writes.

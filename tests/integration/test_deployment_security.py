@@ -20,6 +20,7 @@ from demo.mosaics import HERE, MOSAICS
 from hypereyes.images import content_hash
 from hypereyes_cli.supervisor import Process, free_port, wait_until
 from hypereyes_search.signing import ImageURLSigner
+from tests.cluster import ClusterServers
 from tests.conftest import AdapterFactory
 from tests.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
 from tests.stack import stack
@@ -264,3 +265,31 @@ def test_refused_redis_credentials_stop_a_service_at_start(acl_redis: AclRedis) 
             done.stderr,
         )
         assert "not-the-password" not in done.stderr and "Traceback" not in done.stderr
+
+
+def test_the_stack_runs_on_a_redis_cluster_with_the_acl_user(tmp_path: Path) -> None:
+    """The same ACL user on every node of a cluster: the cluster client finds the nodes
+    (`CLUSTER SLOTS`/`SHARDS`, in the rule) and signs in to each, pub/sub's node too."""
+    admin = "hx-cluster-admin-password"
+    rule = _acl(PASSWORD).split()[1:]  # `user NAME …` as redis-server's --user flag
+    flags = ["--user", *rule, "--requirepass", admin]
+    cluster = ClusterServers(tmp_path / "cluster", node_args=flags, admin_password=admin)
+    cluster.start()
+    try:
+        url = f"redis://hypereyes:{PASSWORD}@127.0.0.1:{cluster.ports[1]}/0"
+        image = base64.b64encode(_png()).decode()
+        body = {
+            "question": MOSAICS[0].question,
+            "images": [{"data": f"data:image/png;base64,{image}"}],
+        }
+        with stack(redis=url, common_env={"REDIS_CLUSTER": "true"}) as running:
+            answer = httpx.post(
+                f"{running.gateway}/v1/ask", json=body, headers=running.headers(), timeout=120
+            )
+        assert answer.status_code == 200, answer.text
+        assert answer.json()["status"] == "completed" and answer.json()["tool_invocations"] > 0
+        anonymous = redis.Redis(host="127.0.0.1", port=cluster.ports[0])
+        with pytest.raises(redis.AuthenticationError):
+            anonymous.ping()
+    finally:
+        cluster.stop()
