@@ -60,7 +60,11 @@ def start_service(
     argv = [sys.executable, "-m", module, "--port", str(port)]
     proc = Process(name, argv, env=env, cwd=ROOT, log_dir=log_dir)
     url = f"http://127.0.0.1:{port}"
-    proc.wait_healthy(f"{url}{ready}")
+    try:
+        proc.wait_healthy(f"{url}{ready}")
+    except (TimeoutError, RuntimeError):
+        proc.stop()  # not left running behind a failed test
+        raise
     return proc, url
 
 

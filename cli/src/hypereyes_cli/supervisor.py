@@ -144,7 +144,10 @@ class Process:
             except httpx.HTTPError:
                 return False
 
-        wait_until(healthy, timeout_s=timeout_s, what=f"{self.name} at {url}", interval_s=0.05)
+        try:
+            wait_until(healthy, timeout_s=timeout_s, what=f"{self.name} at {url}", interval_s=0.05)
+        except TimeoutError as exc:  # alive but not healthy: its log says why
+            raise TimeoutError(f"{exc}; the end of its log:\n{self.log()[-3000:]}") from None
 
 
 def redis_reachable(url: str) -> bool:
