@@ -35,7 +35,7 @@ class Crowd:
 
 
 CROWDS = [
-    pytest.param(Crowd(clients=240, arrivals_s=2, turn_ms=4000), id="240"),
+    pytest.param(Crowd(clients=240, arrivals_s=2, turn_ms=8000), id="240"),
     # The slow tier (make test-slow): on a 2-core machine that also runs the worker and
     # this test's clients, 1,000 arrivals over 20 s; a worker calls the policy 256 at once
     # (POLICY_MAX_CONNECTIONS), so 1,000 runs of a 30-s turn take about two minutes.
