@@ -11,11 +11,12 @@ from pathlib import Path
 
 import httpx
 
+from hypereyes.service_token import bearer, outgoing
 from hypereyes_cli.supervisor import Process, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 SERVICE_TOKEN = os.environ.setdefault("HYPEREYES_SERVICE_TOKEN", secrets.token_urlsafe(32))
-SERVICE_AUTH = {"Authorization": f"Bearer {SERVICE_TOKEN.split(',')[0]}"}
+SERVICE_AUTH = bearer(outgoing(SERVICE_TOKEN))
 """What a test's own HTTP client sends to an internal API."""
 
 

@@ -5,7 +5,7 @@ from typing import Annotated, Any, Self
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from hypereyes.service_token import check_tokens
+from hypereyes.service_token import check_tokens, outgoing
 
 
 class ServiceSettings(BaseSettings):
@@ -57,7 +57,7 @@ class ServiceSettings(BaseSettings):
     def service_token(self) -> str | None:
         """The token this service sends to the others (the first configured)."""
         token = self.HYPEREYES_SERVICE_TOKEN
-        return check_tokens(token.get_secret_value())[0] if token else None
+        return outgoing(token.get_secret_value()) if token else None
 
     @classmethod
     def from_env(cls, **overrides: Any) -> Self:
