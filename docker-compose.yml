@@ -23,6 +23,9 @@ name: hypereyes
 
 x-python-service: &python-service
   restart: unless-stopped
+  # Nothing is written in the image (its bytecode is compiled); only /tmp, in memory.
+  read_only: true
+  tmpfs: [/tmp]
   healthcheck: &python-healthcheck
     interval: 10s
     timeout: 3s
@@ -36,6 +39,10 @@ services:
     # file on a volume, fsynced each second (a crash loses at most about a second). Only
     # the ACL user `hypereyes` gets in, with REDIS_PASSWORD (deploy/redis/start.sh).
     entrypoint: ["sh", "/deploy/redis/start.sh"]
+    user: redis
+    # It writes its data volume and, in memory, the ACL file in /tmp.
+    read_only: true
+    tmpfs: [/tmp]
     environment:
       REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}
     restart: unless-stopped
@@ -43,7 +50,7 @@ services:
       - ./deploy/redis:/deploy/redis:ro
       - redis-data:/data
     healthcheck:
-      test: ["CMD-SHELL", "REDISCLI_AUTH=\"$$REDIS_PASSWORD\" redis-cli --user hypereyes ping | grep -q PONG"]
+      test: ["CMD-SHELL", "REDISCLI_AUTH=\"$$REDIS_PASSWORD\" redis-cli -p \"$${REDIS_PORT:-6379}\" --user hypereyes ping | grep -q PONG"]
       interval: 5s
       timeout: 3s
       retries: 10
@@ -79,7 +86,7 @@ services:
         - CMD
         - python
         - -c
-        - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/readyz', timeout=2)
+        - import os, urllib.request; urllib.request.urlopen(f"http://127.0.0.1:{os.environ['PORT']}/readyz", timeout=2)
     depends_on:
       redis:
         condition: service_healthy
@@ -124,7 +131,7 @@ services:
         - CMD
         - python
         - -c
-        - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8091/readyz', timeout=2)
+        - import os, urllib.request; urllib.request.urlopen(f"http://127.0.0.1:{os.environ['PORT']}/readyz", timeout=2)
     depends_on:
       redis:
         condition: service_healthy
@@ -179,7 +186,7 @@ services:
         - CMD
         - python
         - -c
-        - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8090/readyz', timeout=2)
+        - import os, urllib.request; urllib.request.urlopen(f"http://127.0.0.1:{os.environ['PORT']}/readyz", timeout=2)
     depends_on:
       redis:
         condition: service_healthy
@@ -217,7 +224,7 @@ services:
         - CMD
         - python
         - -c
-        - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=2)
+        - import os, urllib.request; urllib.request.urlopen(f"http://127.0.0.1:{os.environ['PORT']}/health", timeout=2)
     deploy:
       resources:
         limits:

@@ -17,5 +17,6 @@ user default off
 user hypereyes on >${REDIS_PASSWORD} resetkeys ~hx:* resetchannels &hx:* -@all +@read +@write +@stream +@scripting +@pubsub +@transaction +@connection +@fast -@dangerous +info +cluster|slots +cluster|shards
 CONF
 # Every write in the append-only file, fsynced each second (a crash loses at most about a
-# second); a snapshot as well, every minute with 1,000 writes.
-exec redis-server "$conf" --appendonly yes --appendfsync everysec --save "60 1000" "$@"
+# second); a snapshot as well, every minute with 1,000 writes. REDIS_PORT (6379) is for
+# hosts where Redis shares the network with others (docker-compose.hostnet.yml).
+exec redis-server "$conf" --port "${REDIS_PORT:-6379}" --appendonly yes --appendfsync everysec --save "60 1000" "$@"

@@ -1,16 +1,14 @@
 """docker-compose.yml, .env.example and the OpenTelemetry collector's config hang together.
 
-No Docker engine runs here, so the file is read as YAML and checked against the repository:
-Dockerfiles, mounted paths, the variables .env.example lists, the services' own settings
-(each service's environment, interpolated from .env.example, is accepted by its settings
-class) and the routes its health check calls. Where `docker compose` is installed,
-`docker compose config -q` checks the file as well (in the first test).
+Read as YAML and checked against the repository, with no engine: Dockerfiles, mounted
+paths, the variables .env.example lists, the services' own settings (each service's
+environment, interpolated from .env.example, is accepted by its settings class) and the
+routes its health check calls. A real Compose reads and runs it in the container tier
+(tests/containers/test_compose.py).
 """
 
 import os
 import re
-import shutil
-import subprocess
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -187,31 +185,6 @@ def _example_env(**overrides: str) -> dict[str, str]:
     return values
 
 
-def _docker_compose_config() -> None:
-    """`docker compose config -q` with .env.example's values; run only where it exists."""
-    env = {**os.environ, **_example_env()}
-    for profile in ("sim", "gpu"):
-        result = subprocess.run(
-            ["docker", "compose", "-f", str(COMPOSE_FILE), "--profile", profile, "config", "-q"],
-            cwd=ROOT,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=False,
-        )
-        assert result.returncode == 0, result.stderr
-
-
-def _docker_compose_available() -> bool:
-    if shutil.which("docker") is None:
-        return False
-    result = subprocess.run(
-        ["docker", "compose", "version"], capture_output=True, timeout=30, check=False
-    )
-    return result.returncode == 0
-
-
 def test_the_file_has_the_expected_shape_and_services() -> None:
     compose = _compose()
     assert set(compose) <= {"name", "services", "volumes", "networks", "x-python-service"}
@@ -227,8 +200,6 @@ def test_the_file_has_the_expected_shape_and_services() -> None:
         "otel-collector",
         "jaeger",
     }
-    if _docker_compose_available():
-        _docker_compose_config()
 
 
 def test_every_service_has_a_pinned_image_or_builds_from_its_dockerfile() -> None:
@@ -447,8 +418,9 @@ def test_every_service_restarts_has_limits_and_ours_have_health_checks() -> None
     for name, ours in OURS.items():
         test = _services()[name]["healthcheck"]["test"]
         assert test[:3] == ["CMD", "python", "-c"], name
-        url = f"http://127.0.0.1:{_default_port(ours.settings)}{ours.health_path}"
-        assert f"'{url}'" in test[3], name
+        # The port the container listens on, PORT, whatever it is set to (hostnet override).
+        url = f"http://127.0.0.1:{{os.environ['PORT']}}{ours.health_path}"
+        assert f'"{url}"' in test[3], name
         assert serves(ours.app_module, ours.health_path), f"{name} serves no {ours.health_path}"
         # The image's own HEALTHCHECK (the Dockerfile's HEALTH, /healthz unless set).
         args = _services()[name]["build"]["args"]

@@ -1,8 +1,8 @@
 """The one Dockerfile copies paths that exist, and every image docker-compose builds from
 it names a workspace member, a module that runs, and an extra that member has.
 
-No Docker engine runs here; the services themselves are started by the integration tests
-with the same `python -m …` command the images run.
+The images themselves are built and run on a real engine by the container tier
+(tests/containers, `make test-containers`); these checks need none.
 """
 
 import importlib.util
@@ -41,7 +41,9 @@ def test_the_dockerfile_copies_existing_paths_and_every_member() -> None:
     # `uv sync --frozen` needs every workspace member present, not just the one it installs.
     for needed in MEMBERS:
         assert any(needed == c or needed.startswith(c.rstrip("/") + "/") for c in copied), needed
-    assert re.search(r'uv sync --frozen --no-dev --package "\$PACKAGE"', DOCKERFILE)
+    # Not editable: the service stage copies the environment alone, without the sources.
+    assert re.search(r'uv sync --frozen --no-dev --no-editable --package "\$PACKAGE"', DOCKERFILE)
+    assert "COPY --from=build /app/.venv /app/.venv" in DOCKERFILE
 
 
 def test_no_member_keeps_a_dockerfile_of_its_own() -> None:

@@ -1,0 +1,102 @@
+"""docker-compose.yml with a real Compose (v2): it parses and interpolates with `.env`'s
+required secrets and refuses without them, and its `sim` profile, on the host's network
+through docker-compose.hostnet.yml, starts healthy and answers an ask."""
+
+import base64
+import json
+import subprocess
+from collections.abc import Iterator
+from typing import Any
+
+import docker
+import httpx
+import pytest
+
+from demo.mosaics import HERE, MOSAICS
+from hypereyes_cli.supervisor import free_port
+from tests.containers.compose import API_KEY, BINARY, Compose, project, secrets_env
+from tests.containers.inside import run_in
+from tests.procs import ROOT
+
+pytestmark = pytest.mark.containers
+
+PORTS = (
+    "REDIS_PORT",
+    "GATEWAY_PORT",
+    "ORCHESTRATOR_PORT",
+    "POLICY_PORT",
+    "SEARCH_PORT",
+    "SEARCH_PUBLIC_PORT",
+)
+
+
+def _config(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
+    """`docker compose config` of docker-compose.yml alone, with .env.example's values."""
+    argv = [BINARY, "--env-file", str(ROOT / ".env.example"), "-f", "docker-compose.yml"]
+    return subprocess.run(
+        [*argv, *args, "config", "--format", "json"],
+        check=False,
+        cwd=ROOT,
+        env={"PATH": "/usr/bin:/bin", **env},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+@pytest.mark.parametrize("profile", ["sim", "gpu"])
+def test_compose_reads_the_file_with_the_required_secrets(profile: str) -> None:
+    result = _config("--profile", profile, **secrets_env())
+    assert result.returncode == 0, result.stderr
+    services = json.loads(result.stdout)["services"]
+    assert {"redis", "gateway", "orchestrator", "search-adapter"} <= set(services)
+    assert ("policy-sim" in services, "vllm" in services) == (profile == "sim", profile == "gpu")
+    assert services["orchestrator"]["deploy"]["replicas"] == 2
+    for name in ("gateway", "orchestrator", "search-adapter", "redis"):
+        assert services[name]["read_only"] is True, name
+
+
+def test_compose_refuses_the_file_without_a_required_secret() -> None:
+    env = secrets_env()
+    del env["REDIS_PASSWORD"]
+    result = _config(**env)
+    assert result.returncode != 0
+    assert "set REDIS_PASSWORD in .env (see .env.example)" in result.stderr
+
+
+@pytest.fixture
+def sim_stack(images: dict[str, str]) -> Iterator[tuple[Compose, str]]:
+    ports = {name: str(free_port()) for name in PORTS}
+    compose = project("hx-compose", **ports)
+    try:
+        up = compose.run("up", "--detach", "--wait", "--wait-timeout", "180", "gateway")
+        assert up.returncode == 0, up.stderr + compose.run("logs", "--tail", "30").stdout
+        yield compose, f"http://127.0.0.1:{ports['GATEWAY_PORT']}"
+    finally:
+        compose.run("down", "--volumes", "--timeout", "10")
+
+
+def test_the_sim_profile_runs_on_the_host_network_and_answers_an_ask(
+    sim_stack: tuple[Compose, str], engine: docker.DockerClient
+) -> None:
+    compose, gateway = sim_stack
+    mosaic = MOSAICS[0]
+    data = base64.b64encode((HERE / mosaic.file).read_bytes()).decode()
+    body: dict[str, Any] = {
+        "question": mosaic.question,
+        "images": [{"data": f"data:image/png;base64,{data}"}],
+    }
+    answer = httpx.post(
+        f"{gateway}/v1/ask", json=body, headers={"Authorization": f"Bearer {API_KEY}"}, timeout=120
+    )
+    assert answer.status_code == 200, answer.text
+    assert answer.json()["status"] == "completed" and answer.json()["tool_invocations"] > 0
+    label: dict[str, str | list[str] | bool] = {
+        "label": f"com.docker.compose.project={compose.project}"
+    }
+    containers = engine.containers.list(filters=label)
+    running = {c.labels["com.docker.compose.service"]: c for c in containers}
+    assert set(running) == {"redis", "gateway", "orchestrator", "search-adapter", "policy-sim"}
+    for name, container in running.items():
+        assert container.attrs["HostConfig"]["ReadonlyRootfs"], name
+        assert run_in(container, "id", "-u")[1] != "0", name
