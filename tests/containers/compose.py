@@ -36,9 +36,11 @@ class Compose:
 
     project: str
     env: dict[str, str] = field(default_factory=dict)
+    files: tuple[str, ...] = FILES
+    """docker-compose.yml's overrides, in order; relative to the repository."""
 
     def run(self, *args: str, timeout_s: float = 300) -> subprocess.CompletedProcess[str]:
-        files = [arg for name in FILES for arg in ("-f", str(ROOT / name))]
+        files = [arg for name in self.files for arg in ("-f", str(ROOT / name))]
         argv = [BINARY, "--project-name", self.project, *files, *args]
         return subprocess.run(
             argv,
@@ -62,10 +64,11 @@ class Compose:
         services = self.config()["services"]
         return {name: s["image"] for name, s in services.items() if "build" in s}
 
-    def build(self) -> dict[str, str]:
-        """Build every image (BuildKit's cache makes an unchanged one take a second)."""
+    def build(self, *services: str) -> dict[str, str]:
+        """Build the services' images, every one's by default (BuildKit's cache makes an
+        unchanged one take a second)."""
         images = self.built_images()
-        result = self.run("--progress", "plain", "build", timeout_s=BUILD_TIMEOUT_S)
+        result = self.run("--progress", "plain", "build", *services, timeout_s=BUILD_TIMEOUT_S)
         if result.returncode:
             raise BuildFailed(failure(result.stdout + result.stderr, images))
         return images
@@ -130,8 +133,9 @@ def secrets_env() -> dict[str, str]:
     }
 
 
-def project(prefix: str, **env: str) -> Compose:
-    """A project of its own name, with the secrets, the base image and the CA bundle."""
+def project(prefix: str, *overrides: str, **env: str) -> Compose:
+    """A project of its own name, with the secrets, the base image and the CA bundle; the
+    `overrides` are Compose files after docker-compose.hostnet.yml."""
     return Compose(
         f"{prefix}-{secrets.token_hex(3)}",
         {
@@ -141,4 +145,5 @@ def project(prefix: str, **env: str) -> Compose:
             "COMPOSE_PROFILES": "sim",
             **env,
         },
+        (*FILES, *overrides),
     )

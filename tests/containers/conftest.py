@@ -33,10 +33,12 @@ def images(engine: docker.DockerClient) -> dict[str, str]:
     try:
         built = project("hx-build").build()
     except BuildFailed as failed:
-        pytest.fail(str(failed), pytrace=False)
-    for tag in built.values():
-        SIZES[tag] = int(engine.images.get(tag).attrs["Size"])
-    return built
+        message = str(failed)
+    else:
+        for tag in built.values():
+            SIZES[tag] = int(engine.images.get(tag).attrs["Size"])
+        return built
+    pytest.fail(message, pytrace=False)  # outside the handler: no chained traceback
 
 
 def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:

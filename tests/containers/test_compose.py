@@ -6,15 +6,17 @@ import base64
 import json
 import subprocess
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import docker
 import httpx
 import pytest
+import yaml
 
 from demo.mosaics import HERE, MOSAICS
 from hypereyes_cli.supervisor import free_port
-from tests.containers.compose import API_KEY, BINARY, Compose, project, secrets_env
+from tests.containers.compose import API_KEY, BINARY, BuildFailed, Compose, project, secrets_env
 from tests.containers.inside import run_in
 from tests.procs import ROOT
 
@@ -100,3 +102,29 @@ def test_the_sim_profile_runs_on_the_host_network_and_answers_an_ask(
     for name, container in running.items():
         assert container.attrs["HostConfig"]["ReadonlyRootfs"], name
         assert run_in(container, "id", "-u")[1] != "0", name
+
+
+def test_a_broken_dockerfile_fails_the_build_naming_the_image_and_the_step(
+    images: dict[str, str], tmp_path: Path
+) -> None:
+    broken = (
+        (ROOT / "Dockerfile")
+        .read_text()
+        .replace(
+            "USER nobody\n",
+            "RUN python3 -c \"raise SystemExit('this step is broken')\"\nUSER nobody\n",
+        )
+    )
+    (tmp_path / "Dockerfile").write_text(broken)
+    override = tmp_path / "broken.yml"
+    override.write_text(
+        yaml.safe_dump(
+            {"services": {"gateway": {"build": {"dockerfile": str(tmp_path / "Dockerfile")}}}}
+        )
+    )
+    with pytest.raises(BuildFailed) as failed:
+        project("hx-broken", str(override)).build("gateway")
+    message = str(failed.value)
+    assert message.startswith(f"image {images['gateway']} (service gateway) failed to build")
+    assert "RUN python3 -c \"raise SystemExit('this step is broken')\"" in message
+    assert "this step is broken" in message.splitlines()[-1]
