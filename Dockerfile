@@ -36,8 +36,9 @@ RUN --mount=type=secret,id=ca_bundle --mount=type=cache,target=/root/.cache \
  && /opt/uv/bin/uv sync --frozen --no-dev --no-editable --package "$PACKAGE" \
       ${EXTRAS:+--extra "$EXTRAS"}
 
-# The service: the base and the environment, run as nobody. Nothing is written under /app
-# at run time (the bytecode is compiled), so the root filesystem may be read-only.
+# The service: the base and the environment, run as nobody (by number, which Kubernetes'
+# runAsNonRoot can verify). Nothing is written under /app at run time (the bytecode is
+# compiled), so the root filesystem may be read-only.
 FROM ${BASE_IMAGE}
 ARG MODULE
 ARG PORT=8080
@@ -46,7 +47,7 @@ ENV PATH=/app/.venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 \
     HOST=0.0.0.0 PORT=$PORT MODULE=$MODULE HEALTH=$HEALTH
 RUN test -n "$MODULE" || { echo "set --build-arg MODULE"; exit 1; }
 COPY --from=build /app/.venv /app/.venv
-USER nobody
+USER 65534:65534
 EXPOSE $PORT
 HEALTHCHECK --interval=10s --timeout=3s CMD python -c "import urllib.request,os; urllib.request.urlopen(f'http://127.0.0.1:{os.environ[\"PORT\"]}{os.environ[\"HEALTH\"]}')"
 CMD ["sh", "-c", "exec python -m \"$MODULE\""]

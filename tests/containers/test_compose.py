@@ -107,14 +107,11 @@ def test_the_sim_profile_runs_on_the_host_network_and_answers_an_ask(
 def test_a_broken_dockerfile_fails_the_build_naming_the_image_and_the_step(
     images: dict[str, str], tmp_path: Path
 ) -> None:
-    broken = (
-        (ROOT / "Dockerfile")
-        .read_text()
-        .replace(
-            "USER nobody\n",
-            "RUN python3 -c \"raise SystemExit('this step is broken')\"\nUSER nobody\n",
-        )
-    )
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    step = "COPY --from=build /app/.venv /app/.venv\n"
+    assert step in dockerfile
+    failing = "RUN python3 -c \"raise SystemExit('this step is broken')\"\n"
+    broken = dockerfile.replace(step, step + failing)
     (tmp_path / "Dockerfile").write_text(broken)
     override = tmp_path / "broken.yml"
     override.write_text(

@@ -202,9 +202,10 @@ def test_every_container_runs_as_its_image_user_on_a_read_only_root(
         if container.status != "running":
             continue  # the worker the test above killed
         image_user = engine.images.get(container.attrs["Config"]["Image"]).attrs["Config"]["User"]
-        user = container.attrs["Config"]["User"] or image_user
-        assert user in ("nobody", "redis"), f"{name} runs as {user!r}"
-        assert run_in(container, "id", "-u")[1] != "0", f"{name} runs as root"
+        declared = (container.attrs["Config"]["User"] or image_user).partition(":")[0]
+        assert declared, f"{name}: its image declares no user"
+        uid = run_in(container, "id", "-u")[1]
+        assert uid == run_in(container, "id", "-u", declared)[1] != "0", f"{name} runs as {uid}"
         assert container.attrs["HostConfig"]["ReadonlyRootfs"], f"{name}: writable root"
         status, output = run_in(container, "touch", "/probe")
         assert status != 0 and "Read-only file system" in output, name
