@@ -6,11 +6,13 @@ docker-compose.yml + docker-compose.hostnet.yml). An ask goes through them; a wo
 container is killed mid-run and the other finishes the run."""
 
 import base64
+import hashlib
 import json
 import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import docker
@@ -20,7 +22,7 @@ from docker.models.containers import Container
 
 from demo.mosaics import HERE, MOSAICS
 from hypereyes_cli.supervisor import free_port
-from tests.containers.compose import API_KEY, project
+from tests.containers.compose import API_KEY, base_image, ca_bundle, project
 from tests.containers.inside import run_in
 from tests.sse import frames
 
@@ -221,3 +223,29 @@ def test_the_gateway_image_holds_none_of_the_search_adapters_server_libraries(
     }
     assert found["gateway"] == (0, "[]")
     assert found["search-adapter"] == (0, str(list(SEARCH_SERVER_MODULES)))
+
+
+def test_no_image_holds_the_build_secret(
+    engine: docker.DockerClient, images: dict[str, str]
+) -> None:
+    """The CA bundle the builds trusted was a secret mount: no image (read as root, every
+    directory) holds a copy of it that its base did not (where the host's bundle is the
+    distribution's own, the base has one)."""
+    bundle = Path(ca_bundle()).read_bytes()
+    digest = hashlib.sha256(bundle).hexdigest()
+    search = (
+        "command -v find sha256sum >/dev/null || echo no-tools; "
+        f"find / -xdev -type f -size {len(bundle)}c -exec sha256sum {{}} +; ls /run/secrets; true"
+    )
+
+    def copies(tag: str) -> int:
+        found = engine.containers.run(
+            tag, ["sh", "-c", search], user="0", network_mode="none", remove=True, stderr=True
+        )
+        assert isinstance(found, bytes) and b"no-tools" not in found, found
+        assert b"No such file or directory" in found, f"{tag} has /run/secrets"
+        return found.decode().count(digest)
+
+    in_base = copies(base_image())
+    for tag in images.values():
+        assert copies(tag) == in_base, f"{tag} holds a copy of the CA bundle"
