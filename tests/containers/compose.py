@@ -7,6 +7,7 @@ their build args; a failed build is reported as the image and the step that fail
 off BuildKit's plain log.
 """
 
+import base64
 import json
 import os
 import re
@@ -16,12 +17,24 @@ import subprocess
 from dataclasses import dataclass, field
 from typing import Any
 
+from demo.mosaics import HERE, MOSAICS
+from hypereyes_cli.supervisor import free_port
 from hypereyes_gateway.auth import digest
 from tests.procs import ROOT, SERVICE_TOKEN
 
 FILES = ("docker-compose.yml", "docker-compose.hostnet.yml")
 BINARY = os.environ.get("HYPEREYES_COMPOSE", str(ROOT / ".tools/bin/docker-compose"))
 API_KEY = "hx-container-key"
+HEADERS = {"Authorization": f"Bearer {API_KEY}"}
+PORTS = (
+    "REDIS_PORT",
+    "GATEWAY_PORT",
+    "ORCHESTRATOR_PORT",
+    "POLICY_PORT",
+    "SEARCH_PORT",
+    "SEARCH_PUBLIC_PORT",
+)
+"""docker-compose.hostnet.yml's port variables: where each service listens on 127.0.0.1."""
 BUILD_TIMEOUT_S = 900
 
 
@@ -131,6 +144,22 @@ def secrets_env() -> dict[str, str]:
         "REDIS_PASSWORD": secrets.token_hex(16),
         "GRAFANA_ADMIN_PASSWORD": secrets.token_hex(8),
     }
+
+
+def ask(stream: bool = False) -> dict[str, Any]:
+    """The ask the tier sends: the first demo mosaic and its question (image searches)."""
+    mosaic = MOSAICS[0]
+    data = base64.b64encode((HERE / mosaic.file).read_bytes()).decode()
+    return {
+        "question": mosaic.question,
+        "images": [{"data": f"data:image/png;base64,{data}"}],
+        "options": {"stream": stream},
+    }
+
+
+def free_ports() -> dict[str, str]:
+    """A free port of 127.0.0.1 for each of `PORTS`."""
+    return {name: str(free_port()) for name in PORTS}
 
 
 def project(prefix: str, *overrides: str, **env: str) -> Compose:

@@ -2,34 +2,30 @@
 required secrets and refuses without them, and its `sim` profile, on the host's network
 through docker-compose.hostnet.yml, starts healthy and answers an ask."""
 
-import base64
 import json
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import docker
 import httpx
 import pytest
 import yaml
 
-from demo.mosaics import HERE, MOSAICS
-from hypereyes_cli.supervisor import free_port
-from tests.containers.compose import API_KEY, BINARY, BuildFailed, Compose, project, secrets_env
+from tests.containers.compose import (
+    BINARY,
+    HEADERS,
+    BuildFailed,
+    Compose,
+    ask,
+    free_ports,
+    project,
+    secrets_env,
+)
 from tests.containers.inside import run_in
 from tests.procs import ROOT
 
 pytestmark = pytest.mark.containers
-
-PORTS = (
-    "REDIS_PORT",
-    "GATEWAY_PORT",
-    "ORCHESTRATOR_PORT",
-    "POLICY_PORT",
-    "SEARCH_PORT",
-    "SEARCH_PUBLIC_PORT",
-)
 
 
 def _config(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
@@ -68,7 +64,7 @@ def test_compose_refuses_the_file_without_a_required_secret() -> None:
 
 @pytest.fixture
 def sim_stack(images: dict[str, str]) -> Iterator[tuple[Compose, str]]:
-    ports = {name: str(free_port()) for name in PORTS}
+    ports = free_ports()
     compose = project("hx-compose", **ports)
     try:
         up = compose.run("up", "--detach", "--wait", "--wait-timeout", "180", "gateway")
@@ -82,15 +78,7 @@ def test_the_sim_profile_runs_on_the_host_network_and_answers_an_ask(
     sim_stack: tuple[Compose, str], engine: docker.DockerClient
 ) -> None:
     compose, gateway = sim_stack
-    mosaic = MOSAICS[0]
-    data = base64.b64encode((HERE / mosaic.file).read_bytes()).decode()
-    body: dict[str, Any] = {
-        "question": mosaic.question,
-        "images": [{"data": f"data:image/png;base64,{data}"}],
-    }
-    answer = httpx.post(
-        f"{gateway}/v1/ask", json=body, headers={"Authorization": f"Bearer {API_KEY}"}, timeout=120
-    )
+    answer = httpx.post(f"{gateway}/v1/ask", json=ask(), headers=HEADERS, timeout=120)
     assert answer.status_code == 200, answer.text
     assert answer.json()["status"] == "completed" and answer.json()["tool_invocations"] > 0
     label: dict[str, str | list[str] | bool] = {
@@ -125,3 +113,28 @@ def test_a_broken_dockerfile_fails_the_build_naming_the_image_and_the_step(
     assert message.startswith(f"image {images['gateway']} (service gateway) failed to build")
     assert "RUN python3 -c \"raise SystemExit('this step is broken')\"" in message
     assert "this step is broken" in message.splitlines()[-1]
+
+
+def test_the_cli_image_builds_and_runs_the_hypereyes_command(
+    engine: docker.DockerClient, tmp_path: Path
+) -> None:
+    """The `hypereyes` command as an image, as docs/operations.md builds and runs it; built
+    the way docker-compose.hostnet.yml builds the services (its base, secret, network)."""
+    build = {
+        "context": str(ROOT),
+        "network": "host",
+        "args": {
+            "BASE_IMAGE": "${BASE_IMAGE}",
+            "PACKAGE": "hypereyes-cli",
+            "MODULE": "hypereyes_cli",
+        },
+        "secrets": ["ca_bundle"],
+    }
+    cli = {"image": "hypereyes-cli:local", "build": build}
+    override = tmp_path / "cli.yml"
+    override.write_text(yaml.safe_dump({"services": {"cli": cli}}))
+    built = project("hx-cli", str(override)).build("cli")
+    helped = engine.containers.run(
+        built["cli"], ["--help"], entrypoint="hypereyes", network_mode="none", remove=True
+    )
+    assert isinstance(helped, bytes) and b"{up,ask,eval}" in helped

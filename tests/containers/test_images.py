@@ -5,7 +5,6 @@ root, the command and the health check that Compose gives it (the merged
 docker-compose.yml + docker-compose.hostnet.yml). An ask goes through them; a worker's
 container is killed mid-run and the other finishes the run."""
 
-import base64
 import hashlib
 import json
 import re
@@ -20,15 +19,13 @@ import httpx
 import pytest
 from docker.models.containers import Container
 
-from demo.mosaics import HERE, MOSAICS
 from hypereyes_cli.supervisor import free_port
-from tests.containers.compose import API_KEY, base_image, ca_bundle, project
+from tests.containers.compose import HEADERS, ask, base_image, ca_bundle, free_ports, project
 from tests.containers.inside import run_in
 from tests.sse import frames
 
 pytestmark = pytest.mark.containers
 
-HEADERS = {"Authorization": f"Bearer {API_KEY}"}
 HEALTHY_WITHIN_S = 120
 WORKERS = ("worker-a", "worker-b")
 # Only the search adapter's server extra imports these; the gateway's image must not hold them.
@@ -116,11 +113,7 @@ def _wait_healthy(containers: list[Container]) -> None:
 
 @pytest.fixture(scope="module")
 def stack(engine: docker.DockerClient, images: dict[str, str]) -> Iterator[Stack]:
-    ports = {
-        name: str(free_port())
-        for name in ("REDIS_PORT", "GATEWAY_PORT", "ORCHESTRATOR_PORT", "POLICY_PORT")
-    }
-    ports |= {"SEARCH_PORT": str(free_port()), "SEARCH_PUBLIC_PORT": str(free_port())}
+    ports = free_ports()
     compose = project("hx-sdk", **ports)
     services = compose.config()["services"]
     started: dict[str, Container] = {}
@@ -152,18 +145,8 @@ def stack(engine: docker.DockerClient, images: dict[str, str]) -> Iterator[Stack
             volume.remove()
 
 
-def _ask(stream: bool = False) -> dict[str, Any]:
-    mosaic = MOSAICS[0]
-    data = base64.b64encode((HERE / mosaic.file).read_bytes()).decode()
-    return {
-        "question": mosaic.question,
-        "images": [{"data": f"data:image/png;base64,{data}"}],
-        "options": {"stream": stream},
-    }
-
-
 def test_an_ask_through_the_containers_completes_with_its_searches(stack: Stack) -> None:
-    answer = httpx.post(f"{stack.gateway}/v1/ask", json=_ask(), headers=HEADERS, timeout=120)
+    answer = httpx.post(f"{stack.gateway}/v1/ask", json=ask(), headers=HEADERS, timeout=120)
     assert answer.status_code == 200, answer.text + stack.logs()
     body = answer.json()
     assert body["status"] == "completed" and body["answer"], body
@@ -177,7 +160,7 @@ async def test_a_run_whose_worker_container_is_killed_completes_on_the_other(
     finished: dict[str, Any] = {}
     killed = ""
     async with httpx.AsyncClient(timeout=120, headers=HEADERS) as http:
-        request = http.stream("POST", f"{stack.gateway}/v1/ask", json=_ask(stream=True))
+        request = http.stream("POST", f"{stack.gateway}/v1/ask", json=ask(stream=True))
         async with request as response:
             assert response.status_code == 200
             async for event, _, data in frames(response):

@@ -471,6 +471,23 @@ def test_datasource_provisioning_points_at_prometheus() -> None:
     assert source["access"] == "proxy"
 
 
+class _ComposeLoader(yaml.SafeLoader):
+    """YAML as Compose reads it: its merge tags (`!reset`, `!override`, in override files)
+    carry the value they tag."""
+
+
+def _untagged(loader: yaml.SafeLoader, node: yaml.Node) -> object:
+    if isinstance(node, yaml.MappingNode):
+        return loader.construct_mapping(node, deep=True)
+    if isinstance(node, yaml.SequenceNode):
+        return loader.construct_sequence(node, deep=True)
+    return loader.construct_scalar(node)  # type: ignore[arg-type]
+
+
+for _tag in ("!reset", "!override"):
+    _ComposeLoader.add_constructor(_tag, _untagged)
+
+
 def test_dashboard_provisioning_reads_the_dashboards_folder() -> None:
     document = yaml.safe_load((GRAFANA / "provisioning/dashboards/hypereyes.yml").read_text())
     assert document["apiVersion"] == 1
@@ -481,7 +498,8 @@ def test_dashboard_provisioning_reads_the_dashboards_folder() -> None:
     # provisioning folder where Grafana looks for it.
     composes = [*ROOT.glob("docker-compose*.y*ml"), *ROOT.glob("deploy/**/*compose*.y*ml")]
     for compose in composes:
-        services = (yaml.safe_load(compose.read_text()) or {}).get("services") or {}
+        document = yaml.load(compose.read_text(), Loader=_ComposeLoader)
+        services = (document or {}).get("services") or {}
         for name, service in services.items():
             mounts = {}
             for volume in service.get("volumes") or []:
