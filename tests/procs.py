@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 
 from hypereyes.service_token import bearer, outgoing
-from hypereyes_cli.supervisor import Process, free_port
+from hypereyes_cli.supervisor import Process, free_port, free_ports
 
 ROOT = Path(__file__).resolve().parent.parent
 SERVICE_TOKEN = os.environ.setdefault("HYPEREYES_SERVICE_TOKEN", secrets.token_urlsafe(32))
@@ -74,7 +74,9 @@ def start_search_adapter(
 ) -> tuple[Process, str]:
     """The adapter; its public listener (signed images only) on a port of its own, which
     `PUBLIC_BASE_URL` names (an `env` that sets SEARCH_PUBLIC_PORT keeps it)."""
-    public = int(env.get("SEARCH_PUBLIC_PORT") or free_port())
+    internal, public = free_ports(2)  # two at once: never the same one twice
+    port = port or internal
+    public = int(env.get("SEARCH_PUBLIC_PORT") or public)
     env = {
         "SEARCH_PUBLIC_PORT": str(public),
         "PUBLIC_BASE_URL": f"http://127.0.0.1:{public}",

@@ -14,7 +14,7 @@ import httpx
 
 from hypereyes.redis_client import RedisClient, create_redis
 from hypereyes.settings import ServiceSettings
-from hypereyes_cli.supervisor import Process, RedisServer, free_port
+from hypereyes_cli.supervisor import Process, RedisServer, free_port, free_ports
 from hypereyes_gateway.auth import digest
 from hypereyes_orchestrator.store import STREAM
 from tests.balancer import Balancer
@@ -210,8 +210,9 @@ async def chaos_stack(folder: Path, seed: int, *, cluster: bool) -> AsyncIterato
         }
         sim, stack.policy = await asyncio.to_thread(start_policy_sim, sim_env, None, stack.logs)
         stack._others.append(sim)
+        ports = free_ports(2 * ADAPTERS)  # all different: each adapter listens on two
         stack.adapters = [
-            Slot(f"adapter-{i + 1}", free_port(), free_port()) for i in range(ADAPTERS)
+            Slot(f"adapter-{i + 1}", ports[2 * i], ports[2 * i + 1]) for i in range(ADAPTERS)
         ]
         stack.balancer = Balancer([slot.port for slot in stack.adapters])
         stack.public = Balancer([slot.public_port for slot in stack.adapters])

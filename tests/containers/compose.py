@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from demo.mosaics import HERE, MOSAICS
-from hypereyes_cli.supervisor import free_port
+from hypereyes_cli.supervisor import free_ports
 from hypereyes_gateway.auth import digest
 from tests.procs import ROOT, SERVICE_TOKEN
 
@@ -157,9 +157,9 @@ def ask(stream: bool = False) -> dict[str, Any]:
     }
 
 
-def free_ports() -> dict[str, str]:
-    """A free port of 127.0.0.1 for each of `PORTS`."""
-    return {name: str(free_port()) for name in PORTS}
+def port_variables() -> dict[str, str]:
+    """Each of `PORTS` a different free port of 127.0.0.1."""
+    return {name: str(port) for name, port in zip(PORTS, free_ports(len(PORTS)), strict=True)}
 
 
 def project(prefix: str, *overrides: str, **env: str) -> Compose:

@@ -18,7 +18,7 @@ from tests.containers.compose import (
     BuildFailed,
     Compose,
     ask,
-    free_ports,
+    port_variables,
     project,
     secrets_env,
 )
@@ -64,7 +64,7 @@ def test_compose_refuses_the_file_without_a_required_secret() -> None:
 
 @pytest.fixture
 def sim_stack(images: dict[str, str]) -> Iterator[tuple[Compose, str]]:
-    ports = free_ports()
+    ports = port_variables()
     compose = project("hx-compose", **ports)
     try:
         up = compose.run("up", "--detach", "--wait", "--wait-timeout", "180", "gateway")

@@ -20,7 +20,7 @@ import pytest
 from docker.models.containers import Container
 
 from hypereyes_cli.supervisor import free_port
-from tests.containers.compose import HEADERS, ask, base_image, ca_bundle, free_ports, project
+from tests.containers.compose import HEADERS, ask, base_image, ca_bundle, port_variables, project
 from tests.containers.inside import run_in
 from tests.sse import frames
 
@@ -113,7 +113,7 @@ def _wait_healthy(containers: list[Container]) -> None:
 
 @pytest.fixture(scope="module")
 def stack(engine: docker.DockerClient, images: dict[str, str]) -> Iterator[Stack]:
-    ports = free_ports()
+    ports = port_variables()
     compose = project("hx-sdk", **ports)
     services = compose.config()["services"]
     started: dict[str, Container] = {}
