@@ -1,6 +1,6 @@
 # One image per service, from this one file: PACKAGE is the workspace member to install
 # (with EXTRAS, if it has a server extra), MODULE the one `python -m` runs, PORT and HEALTH
-# where it listens and answers liveness. docker-compose.yml builds every service so, e.g.:
+# where it listens and answers liveness (PUBLIC_PORT: a second port it listens on). docker-compose.yml builds every service so, e.g.:
 #   docker build --build-arg PACKAGE=hypereyes-gateway --build-arg MODULE=hypereyes_gateway \
 #     --build-arg PORT=8080 -t hypereyes-gateway .
 # BASE_IMAGE is any Debian-like image with Python 3.11 and its venv module: the official
@@ -43,11 +43,13 @@ FROM ${BASE_IMAGE}
 ARG MODULE
 ARG PORT=8080
 ARG HEALTH=/healthz
+# A second port the service listens on, if it has one (the search adapter's public one).
+ARG PUBLIC_PORT=""
 ENV PATH=/app/.venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 \
     HOST=0.0.0.0 PORT=$PORT MODULE=$MODULE HEALTH=$HEALTH
 RUN test -n "$MODULE" || { echo "set --build-arg MODULE"; exit 1; }
 COPY --from=build /app/.venv /app/.venv
 USER 65534:65534
-EXPOSE $PORT
+EXPOSE $PORT $PUBLIC_PORT
 HEALTHCHECK --interval=10s --timeout=3s CMD python -c "import urllib.request,os; urllib.request.urlopen(f'http://127.0.0.1:{os.environ[\"PORT\"]}{os.environ[\"HEALTH\"]}')"
 CMD ["sh", "-c", "exec python -m \"$MODULE\""]

@@ -162,6 +162,7 @@ services:
         PACKAGE: hypereyes-search
         MODULE: hypereyes_search
         PORT: "8090"
+        PUBLIC_PORT: "8089"
         EXTRAS: server
     environment:
       REDIS_URL: redis://hypereyes:${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}@redis:6379/0

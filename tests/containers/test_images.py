@@ -208,6 +208,18 @@ def test_the_gateway_image_holds_none_of_the_search_adapters_server_libraries(
     assert found["search-adapter"] == (0, str(list(SEARCH_SERVER_MODULES)))
 
 
+def test_each_image_exposes_the_ports_its_service_listens_on(
+    engine: docker.DockerClient, images: dict[str, str]
+) -> None:
+    def exposed(service: str) -> set[str]:
+        return set(engine.images.get(images[service]).attrs["Config"]["ExposedPorts"])
+
+    assert exposed("gateway") == {"8080/tcp"}
+    assert exposed("orchestrator") == {"8091/tcp"}
+    assert exposed("policy-sim") == {"8000/tcp"}
+    assert exposed("search-adapter") == {"8090/tcp", "8089/tcp"}  # search API, public listener
+
+
 def test_no_image_holds_the_build_secret(
     engine: docker.DockerClient, images: dict[str, str]
 ) -> None:

@@ -425,6 +425,8 @@ def test_every_service_restarts_has_limits_and_ours_have_health_checks() -> None
         # The image's own HEALTHCHECK (the Dockerfile's HEALTH, /healthz unless set).
         args = _services()[name]["build"]["args"]
         assert int(args["PORT"]) == _default_port(ours.settings), name
+        public = SearchSettings.model_fields["SEARCH_PUBLIC_PORT"].default
+        assert args.get("PUBLIC_PORT") == (str(public) if name == "search-adapter" else None)
         liveness = args.get("HEALTH", "/healthz")
         assert serves(ours.app_module, liveness), f"{name} serves no {liveness}"
     orchestrator = _services()["orchestrator"]
