@@ -1,6 +1,7 @@
-"""Docker Compose, the real one (v2, `.tools/bin/docker-compose` from `make compose`), over
-docker-compose.yml and its host-network override: the container tier builds every image
-with it and runs the `sim` profile with it.
+"""Docker Compose, the real one (v2: `.tools/bin/docker-compose` from `make compose`, or
+the binary HYPEREYES_COMPOSE names), over docker-compose.yml and its host-network
+override: the container tier builds every image with it and runs the `sim` profile with
+it.
 
 Building goes through Compose so that docker-compose.yml stays the one list of images and
 their build args; a failed build is reported as the image and the step that failed, read
@@ -50,7 +51,7 @@ class Compose:
     project: str
     env: dict[str, str] = field(default_factory=dict)
     files: tuple[str, ...] = FILES
-    """docker-compose.yml's overrides, in order; relative to the repository."""
+    """The Compose files, in order: relative to the repository, or absolute."""
 
     def run(self, *args: str, timeout_s: float = 300) -> subprocess.CompletedProcess[str]:
         files = [arg for name in self.files for arg in ("-f", str(ROOT / name))]
