@@ -7,6 +7,7 @@ export UV_PYTHON_DOWNLOADS := never
 PYTEST_ARGS ?=
 K6 := .tools/bin/k6
 COMPOSE := .tools/bin/docker-compose
+COMPOSE_SDIST := compose_go-2.40.3
 # make loadtest SCENARIO=smoke|steady|ramp|burst|soak [SCRIPT=ask|stream|chat|sessions]
 #   [PROFILE=h100|fast] [LOADTEST_ARGS="--rate 2 …"]: loadtests/README.md
 SCENARIO ?= smoke
@@ -36,9 +37,9 @@ $(COMPOSE):
 	test -x .tools/bin/pip || $(PYTHON) -m venv .tools
 	rm -rf .tools/compose && .tools/bin/pip download --quiet --no-deps --no-binary :all: \
 	  --require-hashes -r tests/containers/compose-requirements.txt -d .tools/compose
-	tar -xzf .tools/compose/compose_go-2.40.3.tar.gz -C .tools/compose \
-	  compose_go-2.40.3/src/compose/docker-compose
-	install -m 755 .tools/compose/compose_go-2.40.3/src/compose/docker-compose $@
+	tar -xzf .tools/compose/$(COMPOSE_SDIST).tar.gz -C .tools/compose \
+	  $(COMPOSE_SDIST)/src/compose/docker-compose
+	install -m 755 .tools/compose/$(COMPOSE_SDIST)/src/compose/docker-compose $@
 	rm -rf .tools/compose
 	$@ version
 

@@ -9,6 +9,7 @@ off BuildKit's plain log.
 """
 
 import base64
+import functools
 import json
 import os
 import re
@@ -105,6 +106,7 @@ def failure(log: str, images: dict[str, str]) -> str:
     )
 
 
+@functools.cache
 def ca_bundle() -> str:
     """The CA bundle the builds trust: HYPEREYES_CA_BUNDLE, else pip's (`pip config`),
     else the one Python's ssl module reads."""
@@ -121,6 +123,7 @@ def ca_bundle() -> str:
     return os.environ.get("SSL_CERT_FILE") or ssl.get_default_verify_paths().openssl_cafile
 
 
+@functools.cache
 def base_image() -> str:
     """BASE_IMAGE, else the local base deploy/docker/base-image.sh makes (or has made)."""
     if image := os.environ.get("BASE_IMAGE"):

@@ -8,7 +8,6 @@ container is killed mid-run and the other finishes the run."""
 import hashlib
 import json
 import re
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +18,7 @@ import httpx
 import pytest
 from docker.models.containers import Container
 
-from hypereyes_cli.supervisor import free_port
+from hypereyes_cli.supervisor import free_port, wait_until
 from tests.containers.compose import HEADERS, ask, base_image, ca_bundle, port_variables, project
 from tests.containers.inside import run_in
 from tests.sse import frames
@@ -94,21 +93,24 @@ def _run(
     )
 
 
+def _healthy(container: Container) -> bool:
+    """Whether its health check passes now; a container that exited fails the wait."""
+    container.reload()
+    state = container.attrs["State"]
+    if state["Status"] == "exited":
+        log = container.logs(tail=30).decode(errors="replace")
+        raise AssertionError(f"{container.name} exited ({state['ExitCode']}):\n{log}")
+    return bool(state.get("Health", {}).get("Status") == "healthy")
+
+
 def _wait_healthy(containers: list[Container]) -> None:
-    deadline = time.monotonic() + HEALTHY_WITHIN_S
-    pending = list(containers)
-    while pending and time.monotonic() < deadline:
-        for container in list(pending):
-            container.reload()
-            state = container.attrs["State"]
-            if state["Status"] == "exited":
-                log = container.logs(tail=30).decode(errors="replace")
-                raise AssertionError(f"{container.name} exited ({state['ExitCode']}):\n{log}")
-            if state.get("Health", {}).get("Status") == "healthy":
-                pending.remove(container)
-        time.sleep(0.5)
-    names = ", ".join(c.name or "" for c in pending)
-    assert not pending, f"not healthy within {HEALTHY_WITHIN_S} s by its health check: {names}"
+    names = ", ".join(c.name or "" for c in containers)
+    wait_until(
+        lambda: all([_healthy(c) for c in containers]),  # each checked, for one that exited
+        timeout_s=HEALTHY_WITHIN_S,
+        what=f"{names} healthy by their health checks",
+        interval_s=0.5,
+    )
 
 
 @pytest.fixture(scope="module")
