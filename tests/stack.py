@@ -44,6 +44,11 @@ class _Images(http.server.SimpleHTTPRequestHandler):
             self.send_header("Location", f"http://127.0.0.1:{port}/two_people.jpg")
             self.end_headers()
             return
+        if self.path.startswith("/to-bad-punycode"):  # a redirect to a malformed IDNA host
+            self.send_response(302)
+            self.send_header("Location", "http://xn--/two_people.jpg")
+            self.end_headers()
+            return
         super().do_GET()
 
     def log_message(self, format: str, *args: object) -> None:

@@ -55,6 +55,10 @@ class _Handler(BaseHTTPRequestHandler):
             self._redirect("/loop")
         elif route == "/to-loopback":
             self._redirect(f"http://127.0.0.1:{self.server.other_port}/image")
+        elif route == "/to-bad-punycode":
+            self._redirect("http://xn--/x.jpg")
+        elif route == "/to-bad-punycode-no-scheme":  # resolved against this URL by us alone
+            self._redirect("//xn--/x.jpg")
         elif route == "/endless":
             self._endless()
         elif route == "/declared-huge":
@@ -306,6 +310,18 @@ async def test_a_redirect_to_loopback_is_refused_after_an_allowed_hostname(
     assert other.paths == []
 
 
+@pytest.mark.parametrize("path", ["/to-bad-punycode", "/to-bad-punycode-no-scheme"])
+async def test_a_redirect_to_a_malformed_punycode_host_is_refused(
+    path: str, server: _Server, make_fetcher: MakeFetcher
+) -> None:
+    dns = FakeDNS()
+    message = await refused(make_fetcher(allow=LOCAL, resolver=dns), url(server, path))
+    assert "redirects to an address that can't be used" in message
+    assert "is not a valid domain name" in message
+    assert server.paths == [path]
+    assert dns.lookups == []
+
+
 @pytest.mark.parametrize(
     ("target", "expected"),
     [
@@ -315,6 +331,9 @@ async def test_a_redirect_to_loopback_is_refused_after_an_allowed_hostname(
         ("http://user:pass@127.0.0.1/image", "must not contain a username or password"),
         ("http://admin@127.0.0.1/image", "must not contain a username or password"),
         ("http:///image", "has no host"),
+        ("http://xn--/x.jpg", "host 'xn--' is not a valid domain name"),
+        ("https://xn--a.example/x.jpg", "host 'xn--a.example' is not a valid domain name"),
+        ("http://XN--/x.jpg", "host 'xn--' is not a valid domain name"),
         ("http://example.com:99999/", "invalid port (99999); use 1 to 65535"),
         ("http://example.com:0/", "invalid port (0)"),
         ("http://example.com:http/", "not a valid URL (is the port a number?)"),

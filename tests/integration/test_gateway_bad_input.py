@@ -425,6 +425,18 @@ CASES = [
         id="url-redirect-to-loopback",
     ),
     pytest.param(
+        ask({"url": "http://xn--/x.jpg"}),
+        422,
+        "host 'xn--' is not a valid domain name",
+        id="url-malformed-punycode",
+    ),
+    pytest.param(
+        ask_image(lambda s: {"url": f"{s.images}/to-bad-punycode"}),
+        422,
+        "redirects to an address that can't be used: its host is not a valid domain name",
+        id="url-redirect-to-malformed-punycode",
+    ),
+    pytest.param(
         ask_image(lambda s: {"url": f"{s.images}/no-such.jpg"}),
         422,
         "returned HTTP 404",

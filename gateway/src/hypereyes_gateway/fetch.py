@@ -4,7 +4,8 @@ A request may name an image by URL, which the gateway downloads. Left alone, tha
 anyone make the gateway fetch `http://169.254.169.254/` (cloud credentials), `localhost`
 admin ports or hosts on the private network. The rules, checked on every hop:
 
-* Only `http`/`https`, no `user:pass@`, a host, a port in 1..65535, at most 2048 characters.
+* Only `http`/`https`, no `user:pass@`, a host (a malformed punycode `xn--` label is refused),
+  a port in 1..65535, at most 2048 characters.
 * The host is resolved once, and every address it resolves to must be public: not loopback,
   private, link-local (the metadata address included), unspecified, multicast, reserved,
   CGNAT, nor an IPv6 form that embeds such an IPv4 address. IP literals are checked the same.
@@ -137,7 +138,14 @@ class ImageFetcher:
             extensions=_tls_name(url),
         )
         logger.debug("fetching image: host=%s hop=%d", url.host, hop)
-        return await self._client.send(request, stream=True)
+        try:
+            return await self._client.send(request, stream=True)
+        except UnicodeError:
+            # httpx works out a redirect's next request even with follow_redirects=False
+            # (`response.next_request`), decoding the Location's host on the way: a malformed
+            # punycode label (`xn--`) raises idna.IDNAError there, before _redirect_target
+            # sees it. Our URL's own host was decoded in _check_url, so this is the target's.
+            raise FetchError(_redirect_refusal(f"its host {_BAD_IDNA}")) from None
 
     async def _checked_address(self, url: httpx.URL, hop: int) -> IPAddress:
         host = _hostname(url)
@@ -290,8 +298,12 @@ def _check_url(url: httpx.URL) -> None:
             "image URLs must not contain a username or password (user:pass@); "
             "use a URL that needs no login"
         )
-    if not url.host:
+    if not url.raw_host:
         raise FetchError("the image URL has no host; give a full URL like https://host/image.png")
+    try:
+        url.host  # noqa: B018 - decodes an `xn--` (punycode) host, raising if it is malformed
+    except UnicodeError:  # idna.IDNAError is one
+        raise FetchError(f"the image URL's host {_hostname(url)!r} {_BAD_IDNA}") from None
     if url.port is not None and not 0 < url.port < 65536:
         raise FetchError(f"the image URL has an invalid port ({url.port}); use 1 to 65535")
 
@@ -315,17 +327,23 @@ def _redirect_location(response: httpx.Response) -> str | None:
     return location
 
 
+_BAD_IDNA = "is not a valid domain name (a malformed internationalized `xn--` label)"
+
+
+def _redirect_refusal(why: object) -> str:
+    return f"the image URL redirects to an address that can't be used: {why}"
+
+
 def _redirect_target(current: httpx.URL, location: str) -> httpx.URL:
-    prefix = "the image URL redirects to an address that can't be used"
     try:
         # Relative to the URL as the user wrote it, not to the pinned IP we connected to.
         target = current.join(location)
     except httpx.InvalidURL:
-        raise FetchError(f"{prefix}: it is not a valid URL") from None
+        raise FetchError(_redirect_refusal("it is not a valid URL")) from None
     try:
         _check_url(target)
     except FetchError as exc:
-        raise FetchError(f"{prefix}: {exc}") from None
+        raise FetchError(_redirect_refusal(exc)) from None
     return target
 
 
