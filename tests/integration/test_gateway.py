@@ -19,6 +19,7 @@ from redis.asyncio import Redis
 from demo.mosaics import HERE, MOSAICS
 from hypereyes.images import crop_box, crop_source, decode_image
 from hypereyes_orchestrator.client import OrchestratorClient
+from hypereyes_orchestrator.store import run_key
 from tests.stack import Stack, stack
 from tests.waits import eventually
 
@@ -434,6 +435,40 @@ async def test_health_metrics_and_the_openapi_document(hx: Stack) -> None:
     assert {"model", "messages", "stream"} <= set(
         spec["components"]["schemas"]["ChatRequest"]["properties"]
     )
+
+
+def counted(metrics: str, route: str, code: int) -> float:
+    """`hypereyes_gateway_requests_total` for one route and code, as /metrics shows it."""
+    sample = f'hypereyes_gateway_requests_total{{code="{code}",route="{route}"}} '
+    lines = [line for line in metrics.splitlines() if line.startswith(sample)]
+    return float(lines[0].removeprefix(sample)) if lines else 0.0
+
+
+async def test_an_unhandled_error_is_a_500_without_a_traceback_and_counted_as_one(
+    hx: Stack, http: httpx.AsyncClient
+) -> None:
+    # GatewayErrors (deploy/prometheus/rules) reads code=~"5.." of this counter: a request
+    # that raised must be there, as the 500 the client got.
+    answer = (await http.post("/v1/ask", json={"question": "What is Hubble?"})).json()
+    redis = Redis.from_url(hx.redis_url)
+    try:  # a record the gateway can't read: a bug's 500, reached through the real app
+        await redis.hset(run_key(answer["id"]), "request", "{not json")
+    finally:
+        await redis.aclose()
+    route = "/v1/runs/{run_id}"
+    before = counted((await http.get("/metrics")).text, route, 500)
+    response = await http.get(f"/v1/runs/{answer['id']}")
+    assert response.status_code == 500
+    assert response.json() == {
+        "error": {
+            "type": "internal_error",
+            "message": "internal error; the service's log has the details",
+        }
+    }
+    assert "Traceback" not in response.text and "ValidationError" not in response.text
+    # A new connection: uvicorn closes the one whose request raised, once it is answered.
+    async with httpx.AsyncClient(base_url=hx.gateway) as fresh:
+        assert counted((await fresh.get("/metrics")).text, route, 500) == before + 1
 
 
 async def test_the_runs_images_inputs_as_sent_crops_cut_as_the_worker_cut_them(
