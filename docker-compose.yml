@@ -45,6 +45,9 @@ services:
     tmpfs: [/tmp]
     environment:
       REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}
+      # Never evicts (noeviction) within this, under the container's 1g (a rewrite of the
+      # append-only file forks): size both for keys × GATEWAY_MAX_KEY_STORED_MB.
+      REDIS_MAXMEMORY: ${REDIS_MAXMEMORY:-768mb}
     restart: unless-stopped
     volumes:
       - ./deploy/redis:/deploy/redis:ro

@@ -19,4 +19,8 @@ CONF
 # Every write in the append-only file, fsynced each second (a crash loses at most about a
 # second); a snapshot as well, every minute with 1,000 writes. REDIS_PORT (6379) is for
 # hosts where Redis shares the network with others (docker-compose.hostnet.yml).
-exec redis-server "$conf" --port "${REDIS_PORT:-6379}" --appendonly yes --appendfsync everysec --save "60 1000" "$@"
+# Memory: at most REDIS_MAXMEMORY, and never evict (the run store must not lose a run
+# silently): past it, a write fails and the gateway answers 503 with Retry-After
+# (docs/operations.md#redis-memory).
+exec redis-server "$conf" --port "${REDIS_PORT:-6379}" --appendonly yes --appendfsync everysec --save "60 1000" \
+  --maxmemory "${REDIS_MAXMEMORY:-768mb}" --maxmemory-policy noeviction "$@"

@@ -1,12 +1,16 @@
-"""The gateway's per-key limits on a real Redis: the GCRA rate and the run slots."""
+"""The gateway's per-key limits on a real Redis: the GCRA rate, the run slots and the
+ledger of bytes stored."""
 
-from collections.abc import AsyncIterator
+import asyncio
+from collections.abc import AsyncIterator, Sequence
 
 import pytest
 import redis
 from redis.asyncio import Redis
 
+from hypereyes.stored import StoredBytes
 from hypereyes_gateway.limits import Limits
+from hypereyes_orchestrator.client import Ended
 
 
 @pytest.fixture
@@ -29,8 +33,8 @@ async def test_run_slots_free_up_when_runs_end_and_only_then(connection: Redis) 
     limits = Limits(connection, rpm=60, max_runs=2, max_pixels=10**9, run_ttl_s=3600)
     done: set[str] = set()
 
-    async def finished(run_ids: list[str]) -> set[str]:
-        return done & set(run_ids)
+    async def finished(run_ids: Sequence[str]) -> Ended:
+        return Ended(frozenset(done & set(run_ids)), frozenset())
 
     assert (await limits.start_run("key", "a", 1, finished)).allowed
     assert (await limits.start_run("key", "b", 1, finished)).allowed
@@ -54,8 +58,8 @@ async def test_a_keys_runs_in_flight_are_bounded_in_pixels_together(connection: 
     limits = Limits(connection, rpm=60, max_runs=8, max_pixels=100, run_ttl_s=3600)
     done: set[str] = set()
 
-    async def finished(run_ids: list[str]) -> set[str]:
-        return done & set(run_ids)
+    async def finished(run_ids: Sequence[str]) -> Ended:
+        return Ended(frozenset(done & set(run_ids)), frozenset())
 
     assert (await limits.start_run("key", "a", 60, finished)).allowed
     over = await limits.start_run("key", "b", 50, finished)  # 110 together
@@ -68,3 +72,51 @@ async def test_a_keys_runs_in_flight_are_bounded_in_pixels_together(connection: 
     assert (await limits.start_run("key", "e", 40, finished)).allowed
     held = await connection.hgetall("hx:limit:pixels:{key}")
     assert held == {b"d": b"60", b"e": b"40"}
+
+
+async def test_a_slot_whose_run_is_not_stored_yet_is_kept(connection: Redis) -> None:
+    """Parallel submits: each takes its slot a few awaits before its run is stored. A run
+    with no record yet is a submit on its way, not a run that ended: its slot is kept
+    (until the submit's grace has passed)."""
+    limits = Limits(connection, rpm=60, max_runs=8, max_pixels=10**9, run_ttl_s=3600)
+    stored: set[str] = set()
+
+    async def ended(run_ids: Sequence[str]) -> Ended:
+        return Ended(frozenset(), frozenset(set(run_ids) - stored))
+
+    decisions = await asyncio.gather(
+        *(limits.start_run("key", f"run-{n}", 1, ended) for n in range(40))
+    )
+    assert sum(d.allowed for d in decisions) == 8
+    assert await connection.zcard("hx:limit:runs:{key}") == 8
+    # Past the grace, a slot with no record is an interrupted submit's: it is freed.
+    allowed = [n for n, d in enumerate(decisions) if d.allowed]
+    stale = f"run-{allowed[0]}"
+    await connection.zincrby("hx:limit:runs:{key}", -61_000, stale)
+    assert (await limits.start_run("key", "late", 1, ended)).allowed
+    members = await connection.zrange("hx:limit:runs:{key}", 0, -1)
+    assert stale.encode() not in members and len(members) == 8
+
+
+async def test_stored_bytes_are_bounded_per_key_and_freed_on_expiry(connection: Redis) -> None:
+    ledger = StoredBytes(connection)
+    assert (await ledger.take("key", "run_a", 600, ttl_s=3600, max_bytes=1000)).allowed
+    full = await ledger.take("key", "run_b", 500, ttl_s=3600, max_bytes=1000)
+    assert not full.allowed and full.held_bytes == 600
+    assert full.frees_in_s is not None and 3500 < full.frees_in_s <= 3600
+    assert (await ledger.take("other key", "run_b", 500, ttl_s=3600, max_bytes=1000)).allowed
+    # Taken in parallel, the budget is exact: 1000 bytes fit ten of 100 and no more.
+    takes = await asyncio.gather(
+        *(ledger.take("par", f"run_{n}", 100, ttl_s=3600, max_bytes=1000) for n in range(30))
+    )
+    assert sum(t.allowed for t in takes) == 10 and await ledger.held("par") == 1000
+    # A recording is kept until deleted: counted whatever the total, never freed by time.
+    assert (await ledger.take("key", "rec:ns", 1000, ttl_s=None)).allowed
+    assert await ledger.held("key") == 1600
+    never = await ledger.take("key", "run_c", 1, ttl_s=3600, max_bytes=1000)
+    assert not never.allowed and never.frees_in_s is None
+    assert await ledger.forget("key", "rec:ns") == 1000
+    # An item's data expired: its bytes are freed with it (moved into the past here).
+    await connection.zincrby("hx:limit:stored:{key}", -3_601_000, "run_a")
+    assert await ledger.held("key") == 0
+    assert await connection.exists("hx:limit:stored:{key}", "hx:limit:stored-bytes:{key}") == 0

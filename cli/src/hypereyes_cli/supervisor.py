@@ -167,10 +167,15 @@ def redis_reachable(url: str) -> bool:
         client.close()
 
 
+MAXMEMORY = "2gb"
+"""A private Redis's memory: past it, writes fail (503s) rather than evict a run."""
+
+
 class RedisServer:
     """A private Redis server, durable as a deployment's: every write goes to its
     append-only file in `folder`, fsynced every second (a crash loses at most about a
-    second of writes), and a restart on the same folder loads it back."""
+    second of writes), and a restart on the same folder loads it back. Like a deployment's
+    it never evicts (`noeviction`: a run is never lost silently), within `MAXMEMORY`."""
 
     def __init__(self, folder: Path, port: int | None = None, log_dir: Path | None = None) -> None:
         """`log_dir`: where its log goes (each start a file of its own), else the system's
@@ -186,6 +191,7 @@ class RedisServer:
         argv = [redis_server_binary(), "--port", str(self.port), "--bind", "127.0.0.1"]
         argv += ["--dir", str(self.folder), "--save", ""]
         argv += ["--appendonly", "yes", "--appendfsync", "everysec"]
+        argv += ["--maxmemory", MAXMEMORY, "--maxmemory-policy", "noeviction"]
         proc = self._proc = Process("redis", argv, log_dir=self.log_dir)
 
         def up() -> bool:

@@ -241,6 +241,18 @@ groups:
 
   - name: hypereyes-security
     rules:
+      - alert: RedisFull
+        expr: sum(increase(hypereyes_gateway_rejections_total{reason="store_full"}[5m])) > 0
+        labels:
+          severity: critical
+          service: gateway
+        annotations:
+          summary: "Redis is full: {{ $value | humanize }} requests refused in 5 minutes"
+          description: >-
+            Redis reached its maxmemory and, as it must for the run store, evicts nothing:
+            writes fail and the gateway answers 503 with Retry-After. Raise REDIS_MAXMEMORY
+            (and the memory Redis may use), or lower GATEWAY_MAX_KEY_STORED_MB, which bounds
+            what each API key stores (docs/operations.md#redis-memory).
       - alert: ServiceTokenRefused
         expr: sum by (job) (increase(hypereyes_service_auth_refused_total[5m])) > 0
         labels:

@@ -337,6 +337,35 @@ tests:
         eval_time: 12m
         exp_alerts: []
 
+  # --- RedisFull ------------------------------------------------------------------------
+  - name: RedisFull — writes refused at maxmemory, then room again
+    interval: 1m
+    input_series:
+      - series: 'hypereyes_gateway_rejections_total{job="gateway",instance="a",reason="store_full"}'
+        values: '0x5 4x15'
+      - series: 'hypereyes_gateway_rejections_total{job="gateway",instance="a",reason="unavailable"}'
+        values: '0x5 9x20'
+    alert_rule_test:
+      - alertname: RedisFull
+        eval_time: 4m
+        exp_alerts: []
+      - alertname: RedisFull
+        eval_time: 8m
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              service: gateway
+            exp_annotations:
+              summary: "Redis is full: 4 requests refused in 5 minutes"
+              description: >-
+                Redis reached its maxmemory and, as it must for the run store, evicts nothing:
+                writes fail and the gateway answers 503 with Retry-After. Raise REDIS_MAXMEMORY
+                (and the memory Redis may use), or lower GATEWAY_MAX_KEY_STORED_MB, which bounds
+                what each API key stores (docs/operations.md#redis-memory).
+      - alertname: RedisFull
+        eval_time: 20m
+        exp_alerts: []
+
   # --- ServiceTokenRefused --------------------------------------------------------------
   - name: ServiceTokenRefused — a caller without the token, then quiet again
     interval: 1m

@@ -7,7 +7,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from hypereyes.body_limit import BodySizeLimit
+from hypereyes.body_limit import BodySizeLimit, JsonShape
 from hypereyes.redis_client import create_redis
 from hypereyes.telemetry import mount_metrics
 from hypereyes_gateway import __version__, errors
@@ -60,7 +60,10 @@ def create_app(settings: GatewaySettings) -> FastAPI:
     app.state.parts = _parts(settings)
     app.add_middleware(RequestMetrics)
     app.add_middleware(
-        BodySizeLimit, max_bytes=settings.GATEWAY_MAX_BODY_BYTES, error_body=errors.body_for
+        BodySizeLimit,
+        max_bytes=settings.GATEWAY_MAX_BODY_BYTES,
+        json_shape=JsonShape(settings.GATEWAY_MAX_JSON_OBJECTS, settings.GATEWAY_MAX_JSON_VALUES),
+        error_body=errors.body_for,
     )
     errors.install(app)
     mount_metrics(app)

@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from redis.exceptions import RedisError
+from redis.exceptions import OutOfMemoryError, RedisError
 from starlette.exceptions import HTTPException
 
 from hypereyes import errors as common
@@ -102,6 +102,10 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RedisError)
     async def _redis(request: Request, exc: RedisError) -> JSONResponse:
         # The pool momentarily exhausted, or Redis away: a refusal to retry, not a failure.
+        if isinstance(exc, OutOfMemoryError):  # maxmemory reached: it never evicts a run
+            metrics.REJECTED.labels("store_full").inc()  # alert RedisFull
+            message = "the service's store is full; retry later (its operators are alerted)"
+            return respond(request, ApiError(503, message, headers={"Retry-After": "30"}))
         metrics.REJECTED.labels("unavailable").inc()
         message = f"the service's store is busy or unreachable ({type(exc).__name__}); retry"
         return respond(request, ApiError(503, message, headers={"Retry-After": "2"}))

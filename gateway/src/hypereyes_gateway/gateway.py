@@ -23,6 +23,7 @@ from hypereyes.images import content_hash, pixels
 from hypereyes.imagestore import ImageStore
 from hypereyes.protocol.prompts import follow_up, with_images
 from hypereyes.redis_client import RedisClient
+from hypereyes.stored import Taken
 from hypereyes_gateway import metrics
 from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
@@ -95,6 +96,7 @@ class Gateway:
             max_runs=settings.GATEWAY_MAX_CONCURRENT_RUNS,
             max_pixels=settings.GATEWAY_MAX_KEY_PIXELS,
             run_ttl_s=settings.ORCH_RUN_TTL_S,
+            max_stored_bytes=settings.GATEWAY_MAX_KEY_STORED_MB * MB,
         )
 
     async def submit(self, key_id: str, ask: Ask) -> Submitted:
@@ -126,8 +128,9 @@ class Gateway:
         await self._admission(ask.options.timeout_s)
         run_id = f"run_{uuid.uuid4().hex}"
         run_pixels = stored_pixels + sum(image.pixels for image in checked)
-        decision = await self._limits.start_run(key_id, run_id, run_pixels, self._runs.finished)
+        decision = await self._limits.start_run(key_id, run_id, run_pixels, self._runs.ended)
         _admit(decision, *_KEY_LIMITS[decision.limit or "runs"])
+        await self._store(key_id, run_id, _stored_bytes(question, history, images), ask.options)
         # The question as the client asked it: a follow-up's run asks it with its context.
         metadata = {**ask.tags, "key": key_id, "api": ask.api, "question": question}
         if ask.keep_session:
@@ -138,6 +141,7 @@ class Gateway:
             session.runs.append((named, run_id))
             if not await self._sessions.save(session):
                 await self._limits.end_run(key_id, run_id)
+                await self._limits.unstore_run(key_id, run_id)
                 raise _busy(None, ask.session_param)
         try:
             # Listed first: a run whose submit fails is skipped by the list, not lost from it.
@@ -145,12 +149,24 @@ class Gateway:
             await self._runs.submit(
                 follow_up(asked, history), images, ask.options, run_id=run_id, metadata=metadata
             )
-        except BaseException:  # not queued: its slot is the key's again
+        except BaseException:  # not queued: its slot and its bytes are the key's again
             with contextlib.suppress(RedisError):
                 await self._limits.end_run(key_id, run_id)
+                await self._limits.unstore_run(key_id, run_id)
             raise
         metrics.RUNS.labels(ask.api).inc()
         return Submitted(run_id, metadata.get("session_id"))
+
+    async def _store(self, key_id: str, run_id: str, nbytes: int, options: RunOptions) -> None:
+        """Count the run's bytes against the key's (kept as long as its record may be: the
+        store's TTL after its last write, and it writes until its deadline), or refuse it
+        (its slot freed again)."""
+        ttl_s = self._settings.ORCH_RUN_TTL_S + math.ceil(options.timeout_s) + QUEUE_GRACE_S
+        taken = await self._limits.store_run(key_id, run_id, nbytes, ttl_s=ttl_s)
+        if taken.allowed:
+            return
+        await self._limits.end_run(key_id, run_id)
+        raise _over_stored(nbytes, taken, self._limits.max_stored_bytes)
 
     def _may_record(self, options: RunOptions) -> None:
         cache = options.search_cache
@@ -367,6 +383,55 @@ def _admit(decision: Decision, reason: str, what: str) -> None:
         headers={"Retry-After": str(decision.retry_after_s)},
         reason=reason,
     )
+
+
+MB = 1_000_000
+RUN_RECORD_BYTES = 64_000
+"""What a run's record and events take in the store beside its images and question: its
+checkpointed conversation, its results, its events (docs/security.md#bytes-stored)."""
+
+
+def _stored_bytes(question: str, history: Sequence[tuple[str, str]], images: list[bytes]) -> int:
+    """What a run makes the store keep: every image it sees (a session's are stored again,
+    their TTL renewed), its question and context, its record."""
+    text = len(question.encode()) + sum(len(q.encode()) + len(a.encode()) for q, a in history)
+    return sum(map(len, images)) + text + RUN_RECORD_BYTES
+
+
+def _over_stored(nbytes: int, taken: Taken, limit: int) -> ApiError:
+    needs = f"this run needs {nbytes / MB:,.1f} MB"
+    if nbytes > limit:
+        return ApiError(
+            413,
+            f"{needs}, more than this key may store in all ({limit / MB:,.0f} MB: "
+            "GATEWAY_MAX_KEY_STORED_MB); send fewer or smaller images",
+            reason="stored",
+        )
+    held = f"this key stores {taken.held_bytes / MB:,.1f} MB of its limit of {limit / MB:,.0f} MB"
+    what = "(its runs' images and records until they expire, its recorded searches)"
+    if taken.frees_in_s is None:
+        return ApiError(
+            429,
+            f"{held} {what}, and {needs}: its recorded searches hold the rest until deleted; "
+            "forget a recorded namespace (`hypereyes eval forget NAME`) to free room",
+            headers={"Retry-After": str(3600)},
+            reason="stored",
+        )
+    retry = max(1, math.ceil(taken.frees_in_s))
+    return ApiError(
+        429,
+        f"{held} {what}, and {needs}: enough of it expires in {_duration(retry)}",
+        headers={"Retry-After": str(retry)},
+        reason="stored",
+    )
+
+
+def _duration(seconds: int) -> str:
+    hours, rest = divmod(seconds, 3600)
+    minutes = math.ceil(rest / 60)
+    if hours == 0:
+        return f"{minutes} min" if seconds >= 60 else f"{seconds} s"
+    return f"{hours} h {minutes} min"
 
 
 def _lost(run_id: str) -> ApiError:

@@ -5,21 +5,27 @@
   come as a burst. Redis's clock, so replicas agree.
 - Concurrent runs: `hx:limit:runs:{key}`, a sorted set of the key's unfinished runs. A
   run holds its slot until it ends — finished, failed, cancelled, or expired from the
-  store — however long it waits in the queue: the caller prunes the ended ones first. The
-  scores are when a run's record expires (the run store's TTL), so an entry is dropped
-  with the run it names, never before. `hx:limit:pixels:{key}` holds each of those runs'
-  decoded pixels: a key's runs in flight hold at most `max_pixels` together.
+  store — however long it waits in the queue. The scores are when a run's record expires
+  (the run store's TTL), so an entry is dropped with the run it names, never before. The
+  caller says which of the key's runs ended and which have no record; a run with no record
+  keeps its slot while its submit may still be storing it (`SUBMIT_GRACE_MS` after the slot
+  was taken), so parallel submits can't free each other's slots. `hx:limit:pixels:{key}`
+  holds each of those runs' decoded pixels: a key's runs in flight hold at most
+  `max_pixels` together.
+- Bytes stored: `hypereyes.stored`, the ledger of what each key keeps in Redis.
 
 The braces of the last two are literal, a hash tag: one script updates both, so on a
 Redis Cluster they share a shard.
 """
 
 import math
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from hypereyes.redis_client import LUA_NOW_MS, RedisClient
+from hypereyes.stored import StoredBytes, Taken
+from hypereyes_orchestrator.client import Ended
 
 RPM_KEY = "hx:limit:rpm:"
 RUNS_KEY = "hx:limit:runs:{{{}}}"
@@ -40,14 +46,22 @@ return {1, 0}
 )
 
 # KEYS: runs, pixels. ARGV: max runs, run id, the run record's TTL ms, retry ms, the run's
-# pixels, max pixels. → {1, 0} | {0, retry, 'runs' | 'pixels'}
+# pixels, max pixels, submit grace ms, n ended, the n ended runs, then the runs with no
+# record. → {1, 0} | {0, retry, 'runs' | 'pixels'}
 _RUNS = (
     LUA_NOW_MS
     + """
+local function forget(run) redis.call('ZREM', KEYS[1], run); redis.call('HDEL', KEYS[2], run) end
 for _, gone in ipairs(redis.call('ZRANGEBYSCORE', KEYS[1], '-inf', now)) do
   redis.call('HDEL', KEYS[2], gone)
 end
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now)
+local ttl, grace, ended = tonumber(ARGV[3]), tonumber(ARGV[7]), tonumber(ARGV[8])
+for i = 9, 8 + ended do forget(ARGV[i]) end
+for i = 9 + ended, #ARGV do
+  local expires = redis.call('ZSCORE', KEYS[1], ARGV[i])
+  if expires and tonumber(expires) - ttl + grace <= now then forget(ARGV[i]) end
+end
 if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then
   return {0, tonumber(ARGV[4]), 'runs'}
 end
@@ -56,7 +70,7 @@ for _, pixels in ipairs(redis.call('HVALS', KEYS[2])) do held = held + tonumber(
 if held > 0 and held + tonumber(ARGV[5]) > tonumber(ARGV[6]) then
   return {0, tonumber(ARGV[4]), 'pixels'}
 end
-local expires = now + tonumber(ARGV[3])
+local expires = now + ttl
 redis.call('ZADD', KEYS[1], expires, ARGV[2])
 redis.call('HSET', KEYS[2], ARGV[2], ARGV[5])
 redis.call('PEXPIREAT', KEYS[1], expires)
@@ -64,6 +78,9 @@ redis.call('PEXPIREAT', KEYS[2], expires)
 return {1, 0}
 """
 )
+SUBMIT_GRACE_MS = 60_000
+"""How long a run with no record keeps its slot: its submit (images stored, then the
+record) takes well under this; a submit interrupted for good frees it then."""
 RETRY_MS = 5000
 """When all of a key's slots are taken, when to try again: runs end at their own pace."""
 
@@ -84,11 +101,21 @@ def _decision(reply: list[Any]) -> Decision:
 
 class Limits:
     def __init__(
-        self, redis: RedisClient, *, rpm: int, max_runs: int, max_pixels: int, run_ttl_s: int
+        self,
+        redis: RedisClient,
+        *,
+        rpm: int,
+        max_runs: int,
+        max_pixels: int,
+        run_ttl_s: int,
+        max_stored_bytes: int = 0,
     ) -> None:
         """`max_pixels`: what a key's runs in flight may decode together; `run_ttl_s`: how
-        long the run store keeps a run (`ORCH_RUN_TTL_S`)."""
+        long the run store keeps a run (`ORCH_RUN_TTL_S`); `max_stored_bytes`: what a key
+        may keep in the store (0: no bound)."""
         self._redis = redis
+        self._stored = StoredBytes(redis)
+        self._max_stored = max_stored_bytes
         self._rpm = rpm
         self._max_runs = max_runs
         self._max_pixels = max_pixels
@@ -106,18 +133,16 @@ class Limits:
         key_id: str,
         run_id: str,
         pixels: int,
-        finished: Callable[[list[str]], Awaitable[set[str]]],
+        ended: Callable[[Sequence[str]], Awaitable[Ended]],
     ) -> Decision:
         """Take one of the key's run slots for `run_id` (whose images decode to `pixels`),
-        until it ends; `finished` says which of the key's runs have ended (or no longer
-        exist), to free their slots first. A key's first run is never refused its pixels:
-        the gateway bounds one run's already."""
+        until it ends; `ended` says which of the key's runs ended and which have no record,
+        to free their slots first (in the same script that takes the new one). A key's
+        first run is never refused its pixels: the gateway bounds one run's already."""
         key = RUNS_KEY.format(key_id)
         stored: list[Any] = await self._redis.zrange(key, 0, -1)
         members = [m.decode() for m in stored]
-        done = await finished(members) if members else set()
-        if done:
-            await self._forget(key_id, *done)
+        gone = await ended(members) if members else Ended(frozenset(), frozenset())
         args: list[str | int] = [
             self._max_runs,
             run_id,
@@ -125,8 +150,27 @@ class Limits:
             RETRY_MS,
             pixels,
             self._max_pixels,
+            SUBMIT_GRACE_MS,
+            len(gone.finished),
+            *gone.finished,
+            *gone.missing,
         ]
         return _decision(await self._runs(keys=[key, PIXELS_KEY.format(key_id)], args=args))
+
+    async def store_run(self, key_id: str, run_id: str, nbytes: int, *, ttl_s: int) -> Taken:
+        """Count what the run makes the store keep (`nbytes`, for `ttl_s`) against the
+        key's bytes stored; not taken when over (nothing is counted then)."""
+        return await self._stored.take(
+            key_id, run_id, nbytes, ttl_s=ttl_s, max_bytes=self._max_stored
+        )
+
+    async def unstore_run(self, key_id: str, run_id: str) -> None:
+        """A run that was not queued after all: its bytes were never stored."""
+        await self._stored.forget(key_id, run_id)
+
+    @property
+    def max_stored_bytes(self) -> int:
+        return self._max_stored
 
     async def end_run(self, key_id: str, run_id: str) -> None:
         await self._forget(key_id, run_id)

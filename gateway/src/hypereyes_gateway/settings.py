@@ -33,6 +33,16 @@ class GatewaySettings(RunStoreSettings):
         "hypereyes", description="The model id of /v1/models and chat completions."
     )
     GATEWAY_MAX_BODY_BYTES: Positive = Field(20_000_000, description="Size of a request body.")
+    GATEWAY_MAX_JSON_OBJECTS: Positive = Field(
+        4096,
+        description="Objects and arrays in a JSON body, counted before it is parsed (a "
+        "parse of many small values holds the process: 413 past it).",
+    )
+    GATEWAY_MAX_JSON_VALUES: Positive = Field(
+        65_536,
+        description="Values in a JSON body (its commas), counted before it is parsed (413 "
+        "past it).",
+    )
     GATEWAY_MAX_IMAGES: Annotated[int, Field(ge=0, le=50)] = Field(
         8, description="Images in one request."
     )
@@ -49,6 +59,12 @@ class GatewaySettings(RunStoreSettings):
         320_000_000,
         description="Decoded pixels of one API key's runs in flight together (queued or "
         "running, all gateway replicas together).",
+    )
+    GATEWAY_MAX_KEY_STORED_MB: Annotated[int, Field(ge=0)] = Field(
+        1024,
+        description="Megabytes one API key may keep in Redis (its runs' images and records "
+        "until they expire, its recorded searches until deleted; all replicas together); "
+        "0: no bound.",
     )
     GATEWAY_MAX_QUESTION_CHARS: Positive = Field(4000, description="Length of a question.")
     GATEWAY_MAX_CONTEXT_CHARS: Positive = Field(

@@ -60,6 +60,9 @@ REFUSED: Rules = {
 have asked for. Every other parameter the agent does not use is accepted and ignored, as
 vLLM does: listed in `X-HyperEyes-Ignored-Params` and the debug log."""
 MAX_LISTED = 32
+MAX_MESSAGES = 512
+"""Messages of a chat, items of a response's input: far more than a conversation within
+`GATEWAY_MAX_CONTEXT_CHARS` has, and refused before the rest is validated."""
 NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
@@ -106,7 +109,7 @@ class ChatRequest(BaseChatRequest):
 
     model_config = ConfigDict(extra="allow")
 
-    messages: Annotated[list[RequestMessage], Field(min_length=1)]
+    messages: Annotated[list[RequestMessage], Field(min_length=1, max_length=MAX_MESSAGES)]
     logprobs: bool | None = None
     top_logprobs: int | None = None
     modalities: list[str] | None = None

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from hypereyes.openai_chat import ImagePart, ImageURL, TextPart, omitted
 from hypereyes_gateway.openai.protocol import (
+    MAX_MESSAGES,
     ChatRun,
     RequestMessage,
     Rules,
@@ -97,7 +98,7 @@ class ResponseRequest(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     model: str
-    input: Annotated[list[InputMessage], Field(min_length=1)]
+    input: Annotated[list[InputMessage], Field(min_length=1, max_length=MAX_MESSAGES)]
     """A string is one user message; `reasoning` items (a previous output sent back) are
     skipped."""
     instructions: str | None = None

@@ -27,6 +27,7 @@ from hypereyes_orchestrator.store import (
     RUN_TTL_S,
     Backlog,
     Cancelled,
+    Ended,
     RunNotFound,
     RunStore,
 )
@@ -34,6 +35,7 @@ from hypereyes_orchestrator.store import (
 __all__ = [
     "Backlog",
     "Cancelled",
+    "Ended",
     "ImageNotFound",
     "ImagesBusy",
     "OrchestratorClient",
@@ -122,6 +124,11 @@ class OrchestratorClient:
     async def finished(self, run_ids: Sequence[str]) -> set[str]:
         """Which of these runs have ended, or no longer exist (expired)."""
         return await self._store.finished(run_ids)
+
+    async def ended(self, run_ids: Sequence[str]) -> Ended:
+        """Which of these runs have ended, and which have no record (expired, or a submit
+        that has not stored it yet): what freeing a run's slot needs to tell apart."""
+        return await self._store.ended(run_ids)
 
     async def workers(self) -> list[str]:
         """The workers that renewed their runs within the visibility timeout."""

@@ -39,7 +39,7 @@ import re
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, NamedTuple, TypeVar
 
 from pydantic import BaseModel, ValidationError
 from redis.exceptions import ConnectionError, RedisError, ResponseError
@@ -423,6 +423,13 @@ class EventBatch:
     """The read stopped at its count: the stream may hold more past `last`."""
 
 
+class Ended(NamedTuple):
+    finished: frozenset[str]
+    """Runs that ended (their record says so)."""
+    missing: frozenset[str]
+    """Runs with no record: expired, or not stored yet."""
+
+
 class RunStore:
     """Runs in Redis, as typed operations. `ttl_s`: how long a run, its events and its
     images are kept (`ORCH_RUN_TTL_S`)."""
@@ -568,15 +575,23 @@ class RunStore:
 
     async def finished(self, run_ids: Sequence[str]) -> set[str]:
         """Which of these runs have ended, or no longer exist (expired)."""
+        ended = await self.ended(run_ids)
+        return set(ended.finished | ended.missing)
+
+    async def ended(self, run_ids: Sequence[str]) -> Ended:
+        """Which of these runs have ended, and which have no record: expired, or not
+        stored yet (a submit still on its way); the ones queued or running are in neither."""
         async with self.redis.pipeline(transaction=False) as pipe:
             for run_id in run_ids:
                 pipe.hget(run_key(run_id), "status")
             statuses = await pipe.execute()
-        return {
-            run_id
-            for run_id, status in zip(run_ids, statuses, strict=True)
-            if status is None or status.decode() in FINAL_STATUSES
-        }
+        finished, missing = set(), set()
+        for run_id, status in zip(run_ids, statuses, strict=True):
+            if status is None:
+                missing.add(run_id)
+            elif status.decode() in FINAL_STATUSES:
+                finished.add(run_id)
+        return Ended(frozenset(finished), frozenset(missing))
 
     async def workers(self) -> list[str]:
         """The workers that renewed their runs within the visibility timeout."""
