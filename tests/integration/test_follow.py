@@ -14,7 +14,7 @@ from redis.asyncio import BlockingConnectionPool, Redis
 from hypereyes_orchestrator import events
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.follow import EventHub, TooSlow
-from hypereyes_orchestrator.store import RunStore, run_key
+from hypereyes_orchestrator.store import RunStore, live_channel, run_key
 from tests.waits import eventually
 
 
@@ -116,6 +116,26 @@ async def test_a_finished_run_ends_at_once_wherever_it_is_resumed(
     assert await collect(hub, "run_done", first) == [last]
     assert await collect(hub, "run_done", last) == []
     assert await collect(hub, "run_done", "18446744073709551615-0") == []
+
+
+async def test_a_running_run_resumed_from_past_its_end_ends_with_it(
+    store: RunStore, hub: EventHub
+) -> None:
+    await running(store, "run_past")
+    await write(store, "run_past", events.TurnStarted(turn=0))
+    past = "18446744073709551615-0"  # no id the run has written, nor will
+    following = asyncio.create_task(collect(hub, "run_past", past))
+
+    async def subscribed() -> bool:
+        [(_, count)] = await store.redis.pubsub_numsub(live_channel("run_past"))
+        return bool(count)
+
+    await eventually(subscribed, timeout_s=10, what="the run's channel subscribed")
+    await write(store, "run_past", events.TurnStarted(turn=1))
+    await write(store, "run_past", finished())
+    # Nothing past that id, and the end: as from that id once the run had ended.
+    assert await asyncio.wait_for(following, timeout=10) == []
+    assert await collect(hub, "run_past", past) == []
 
 
 async def test_a_follower_too_slow_for_its_buffer_is_cut_off_and_resumes_without_a_gap(

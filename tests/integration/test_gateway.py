@@ -122,6 +122,36 @@ async def test_ask_streams_events_and_a_reconnect_continues_after_the_last_id(
         assert resumed.status_code == 200 and sse_events(resumed.text) == []
 
 
+@pytest.fixture(scope="module")
+def slow_hx() -> Iterator[Stack]:
+    """A policy that takes a minute a turn: a run runs until it is cancelled."""
+    with stack(sim_env={"SIM_TTFT_MS": "60000"}) as running:
+        yield running
+
+
+async def test_a_running_runs_stream_resumed_from_past_its_end_ends_with_the_run(
+    slow_hx: Stack,
+) -> None:
+    past = "18446744073709551615-18446744073709551615"  # no id the run has written, nor will
+    headers = slow_hx.headers()
+    async with httpx.AsyncClient(base_url=slow_hx.gateway, headers=headers, timeout=30) as http:
+        body = {"question": "What is Hubble?", "options": {"stream": True}}
+        async with http.stream("POST", "/v1/ask", json=body) as asked:
+            run_id = asked.headers["x-run-id"]
+            async for line in asked.aiter_lines():
+                if line == "event: turn.started":  # turn 0 waits on the policy
+                    break
+            after = {"Last-Event-ID": past}
+            async with http.stream("GET", f"/v1/runs/{run_id}/events", headers=after) as resumed:
+                assert resumed.status_code == 200
+                cancelled = await http.post(f"/v1/runs/{run_id}/cancel")
+                assert cancelled.json()["status"] == "running"
+                # The run ends within a heartbeat; a stream that didn't would run into this.
+                text = (await asyncio.wait_for(resumed.aread(), timeout=20)).decode()
+    # Nothing past that id, then the end: as when resuming from it once the run had ended.
+    assert sse_events(text) == []
+
+
 async def test_a_follow_up_reuses_the_sessions_images_and_answers(
     http: httpx.AsyncClient, runs: OrchestratorClient
 ) -> None:

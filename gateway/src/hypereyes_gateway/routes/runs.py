@@ -102,7 +102,8 @@ async def events(
     after: Annotated[EventId | None, Query()] = None,
 ) -> EventSourceResponse:
     """The run's events as Server-Sent Events, from the start or after `Last-Event-ID`
-    (or `?after=`), until `run.finished`."""
+    (or `?after=`), until `run.finished`; from an id at or past the run's end, nothing,
+    and the stream closes once the run has ended."""
     await gateway.info(key_id, run_id)
     start = last_event_id or after or "0-0"
     return EventSourceResponse(stream(gateway, key_id, run_id, start, False, release=False))

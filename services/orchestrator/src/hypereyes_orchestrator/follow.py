@@ -13,6 +13,10 @@ A follower first waits until its run's channel is subscribed, then reads what th
 holds past its id (`XRANGE`), then takes the channel's events, skipping any it has seen:
 every event once, in order, wherever it started. Pub/sub loses messages only while its
 connection is down, so after a reconnect every follower catches up from the stream again.
+A follower whose id is past the end of its run's stream (an id the run has not written:
+`Last-Event-ID` of another run, or made up) gets what the run writes past that id, and
+when the run ends its following ends too, with nothing more if the run's `run.finished` is
+at or before that id: as it would have, had it resumed from that id once the run ended.
 One that reads too slowly for its queue is dropped with `TooSlow`: the stream is the
 record, so it resumes from the last id it got.
 """
@@ -127,8 +131,9 @@ class EventHub:
 
     async def follow(self, run_id: str, after: str) -> AsyncIterator[RunEvent]:
         """The run's events after the id `after`, until `run.finished`; at once nothing
-        for a finished run whose end is at or before `after`. Raises RunNotFound, and
-        TooSlow for a follower that fell a buffer behind."""
+        for a finished run whose end is at or before `after`, and nothing more when a
+        running one ends, for an `after` past its end. Raises RunNotFound, and TooSlow for
+        a follower that fell a buffer behind."""
         follower = _Follower(asyncio.Queue(maxsize=self._buffer))
         name = live_channel(run_id).encode()
         channel = self._join(name, follower)
@@ -151,6 +156,8 @@ class EventHub:
                 if await self._ended(run_id) and last == after:
                     return
                 async for event in self._live(follower, last):
+                    if event.type == "run.finished" and _id(event.id) <= _id(last):
+                        return  # `after` is past the run's end: it ended with nothing more
                     last = event.id
                     yield event
                     if event.type == "run.finished":
@@ -167,7 +174,8 @@ class EventHub:
         return status in FINAL_STATUSES
 
     async def _live(self, follower: _Follower, last: str) -> AsyncIterator[RunEvent]:
-        """The channel's events past `last`, until a resync is asked for."""
+        """The channel's events past `last`, until a resync is asked for; and its
+        `run.finished` wherever it is, so that a follower from past the end sees the end."""
         seen = _id(last)
         while True:
             item = await follower.queue.get()
@@ -175,7 +183,7 @@ class EventHub:
                 raise TooSlow("the client read the run's events too slowly")
             if item is _Signal.RESYNC:
                 return
-            if _id(item.id) <= seen:
+            if _id(item.id) <= seen and item.type != "run.finished":
                 continue  # read already from the stream itself
             seen = _id(item.id)
             yield item
