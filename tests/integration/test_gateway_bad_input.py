@@ -6,6 +6,7 @@ One table, one row per request. Each row compares what Redis holds before and af
 request (runs and their events, sessions, images, run slots), so that a row marked as a
 known bug (which may queue a run) can't fail the rows after it."""
 
+import asyncio
 import base64
 import functools
 import hashlib
@@ -23,6 +24,7 @@ from redis.asyncio import Redis
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.store import STREAM, run_key
 from tests.stack import Stack, stack
+from tests.waits import eventually
 
 QUESTION = "Who is in the picture?"
 BODY_LIMIT = 20_000_000
@@ -950,3 +952,50 @@ async def test_the_checks_see_what_a_good_request_leaves(
     assert run_key(answer["id"]) in left
     assert f"hx:session:{answer['session_id']}" in left
     assert f"hx:img:{hashlib.sha256(photo).hexdigest()}" in left
+
+
+@pytest.mark.parametrize(
+    ("content_type", "partial"),
+    [
+        ("application/json", b'{"question": "Who is it?", "images": [{"data": "' + b"A" * 4000),
+        (
+            "multipart/form-data; boundary=hx",
+            b"--hx\r\nContent-Disposition: form-data; name=question\r\n\r\nWho is it?\r\n"
+            b'--hx\r\nContent-Disposition: form-data; name=image; filename="a.jpg"\r\n'
+            b"Content-Type: image/jpeg\r\n\r\n" + b"\xff\xd8" * 2000,
+        ),
+    ],
+    ids=["json", "multipart"],
+)
+async def test_a_client_hanging_up_mid_upload_is_one_line_of_log_and_leaves_nothing(
+    hx: Stack, aredis: Redis, content_type: str, partial: bytes
+) -> None:
+    (gateway,) = [proc for proc in hx.procs if proc.name == "gateway"]
+    said = len(gateway.log())
+    before = await stored(aredis)
+    host, _, port = hx.gateway.removeprefix("http://").rpartition(":")
+    _, writer = await asyncio.open_connection(host, int(port))
+    head = (
+        f"POST /v1/ask HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer {hx.keys[2]}\r\n"
+        f"Content-Type: {content_type}\r\nContent-Length: 1000000\r\n\r\n"
+    )
+    writer.write(head.encode() + partial)  # then hangs up, most of the body unsent
+    await writer.drain()
+    writer.close()
+    await writer.wait_closed()
+
+    async def told() -> bool:
+        return any(what in gateway.log()[said:] for what in ("hung up", "ClientDisconnect"))
+
+    await eventually(told, timeout_s=10, what="the gateway to log the hang-up")
+    lines = gateway.log()[said:].splitlines()
+    assert not [line for line in lines if "ERROR" in line or "Traceback" in line], lines
+    hung_up = [line for line in lines if "hung up" in line]
+    assert len(hung_up) == 1 and " INFO " in hung_up[0] and "POST /v1/ask" in hung_up[0], lines
+    assert await aredis.xlen(STREAM) == 0, "queued despite the hang-up"
+    backlog = await OrchestratorClient(aredis).backlog()
+    assert (backlog.waiting, backlog.running) == (0, 0)
+    assert await stored(aredis) - before == set(), "stored despite the hang-up"
+    async with httpx.AsyncClient(base_url=hx.gateway) as http:
+        metrics = (await http.get("/metrics")).text
+    assert 'hypereyes_gateway_requests_total{code="500",route="/v1/ask"}' not in metrics

@@ -10,9 +10,10 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException
+from starlette.requests import ClientDisconnect
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +30,12 @@ _TYPES = {
     429: "rate_limited",
     503: "unavailable",
 }
+
+
+CLIENT_CLOSED = 499
+"""The status a request is answered (and counted) with when its client hung up before its
+body was read: nginx's "client closed request". Nobody reads it, and it is no 5xx: a
+client leaving is normal, not the service failing."""
 
 
 class ErrorDetail(BaseModel):
@@ -122,6 +129,17 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _http(_: Request, exc: HTTPException) -> JSONResponse:
         headers = dict(exc.headers) if exc.headers else None
         return error_response(exc.status_code, str(exc.detail), headers=headers)
+
+    @app.exception_handler(ClientDisconnect)
+    async def _gone(request: Request, _: ClientDisconnect) -> Response:
+        # A client that hangs up mid-upload: one line, no traceback. Nothing was done for
+        # the request yet (a route reads its body before acting on it).
+        log.info(
+            "the client hung up before its request's body arrived: %s %s",
+            request.method,
+            request.url.path,
+        )
+        return Response(status_code=CLIENT_CLOSED)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
