@@ -1,9 +1,12 @@
 """OpenAI's Responses API end to end, spoken by the real `openai` SDK (`client.responses`):
 plain, streamed, in the background (retrieved, its stream resumed, cancelled), continued
-with `previous_response_id`; on the whole stack as real processes."""
+with `previous_response_id` (branches apart, in parallel); on the whole stack as real
+processes, the policy-sim keeping a log of what it was asked."""
 
+import asyncio
 import base64
 from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -11,6 +14,7 @@ import openai
 import pytest
 
 from demo.mosaics import HERE, MOSAICS
+from hypereyes_policy_sim import requestlog
 from tests.stack import Stack, stack
 from tests.waits import eventually
 
@@ -19,8 +23,15 @@ FINAL = {"response.completed", "response.incomplete", "response.failed"}
 
 
 @pytest.fixture(scope="module")
-def hx() -> Iterator[Stack]:
-    with stack(sim_env={"SIM_TTFT_MS": "400"}) as running:  # long enough to cancel a run
+def asked_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The policy-sim's log of its requests: what each run's policy was asked."""
+    return tmp_path_factory.mktemp("policy") / "requests.jsonl"
+
+
+@pytest.fixture(scope="module")
+def hx(asked_log: Path) -> Iterator[Stack]:
+    sim = {"SIM_TTFT_MS": "400", "SIM_REQUEST_LOG": str(asked_log)}  # 400: time to cancel
+    with stack(sim_env=sim) as running:
         yield running
 
 
@@ -31,8 +42,9 @@ async def client(hx: Stack) -> AsyncIterator[openai.AsyncOpenAI]:
     await sdk.close()
 
 
-def asked(question: str = MOSAIC.question) -> Any:  # the SDK's ResponseInputParam
-    image = base64.b64encode((HERE / MOSAIC.file).read_bytes()).decode()
+def asked(question: str = MOSAIC.question, file: str = MOSAIC.file) -> Any:
+    """One user message: `question` and the image `file` (the SDK's ResponseInputParam)."""
+    image = base64.b64encode((HERE / file).read_bytes()).decode()
     content = [
         {"type": "input_text", "text": question},
         {"type": "input_image", "image_url": f"data:image/jpeg;base64,{image}"},
@@ -179,4 +191,100 @@ async def test_parameters_that_change_nothing_are_named(client: openai.AsyncOpen
     with pytest.raises(openai.BadRequestError, match="`tools` is not supported"):
         await client.responses.create(
             model="hypereyes", input="Hi?", tools=[{"type": "web_search"}]
+        )
+
+
+def policy_asked(log: Path, question: str) -> str:
+    """The question as the policy was asked it (its context first), by the run that asked
+    `question`: the first user message of each of its turns, the same every turn."""
+    (user,) = {
+        entry.user
+        for entry in requestlog.read(log)
+        if entry.user.startswith(question) or f"Question: {question}" in entry.user
+    }
+    return user
+
+
+def exchange(question: str, response: Any, images: str = "") -> str:
+    """An earlier exchange as the policy reads it in a follow-up's context."""
+    return f"Q: {question}{images}\nA: {response.output_text}\n"
+
+
+async def run_images(hx: Stack, client: openai.AsyncOpenAI, response: Any) -> list[bytes]:
+    """The images the response's run was given, in order (its input items' URLs)."""
+    (item,) = (await client.responses.input_items.list(response.id)).data
+    assert item.type == "message"
+    urls = [part.model_dump()["image_url"] for part in item.content if part.type == "input_image"]
+    async with httpx.AsyncClient(headers=hx.headers()) as http:
+        return [(await http.get(url)).content for url in urls]
+
+
+async def test_responses_continuing_one_response_see_its_chain_and_not_each_other(
+    hx: Stack, client: openai.AsyncOpenAI, asked_log: Path
+) -> None:
+    pictures = [(HERE / mosaic.file).read_bytes() for mosaic in MOSAICS[:3]]
+    q1, q2, q3, q4 = (f"Branch test {n}: who is this?" for n in range(1, 5))
+    r1 = await client.responses.create(model="hypereyes", input=asked(q1, MOSAICS[0].file))
+    # r2 and r3 both continue r1, each with an image of its own; r2 ends before r3 is asked.
+    r2 = await client.responses.create(
+        model="hypereyes", input=asked(q2, MOSAICS[1].file), previous_response_id=r1.id
+    )
+    r3 = await client.responses.create(
+        model="hypereyes", input=asked(q3, MOSAICS[2].file), previous_response_id=r1.id
+    )
+    r4 = await client.responses.create(model="hypereyes", input=q4, previous_response_id=r2.id)
+    assert all(r.status == "completed" and r.output_text for r in (r1, r2, r3, r4))
+    assert (r3.previous_response_id, r4.previous_response_id) == (r1.id, r2.id)
+    first = exchange(q1, r1, " (image img_0)")
+    for question, other in ((q2, q3), (q3, q2)):
+        seen = policy_asked(asked_log, question)
+        assert other not in seen
+        assert seen == f"Earlier in this conversation:\n{first}\nQuestion: {question} (image img_1)"
+    assert await run_images(hx, client, r2) == [pictures[0], pictures[1]]
+    assert await run_images(hx, client, r3) == [pictures[0], pictures[2]]  # not r2's
+    # r4 continues r2: r1's exchange and r2's, with r2's image, and never r3's.
+    seen = policy_asked(asked_log, q4)
+    second = exchange(q2, r2, " (image img_1)")
+    assert seen == f"Earlier in this conversation:\n{first}{second}\nQuestion: {q4}"
+    assert await run_images(hx, client, r4) == [pictures[0], pictures[1]]
+
+
+async def test_two_continuations_of_one_response_at_once_both_answer_in_their_own_context(
+    hx: Stack, client: openai.AsyncOpenAI, asked_log: Path
+) -> None:
+    q1, qa, qb = "Parallel test: who is this?", "Parallel test: and A?", "Parallel test: and B?"
+    r1 = await client.responses.create(model="hypereyes", input=asked(q1))
+    ra, rb = await asyncio.gather(
+        *(
+            client.responses.create(model="hypereyes", input=q, previous_response_id=r1.id)
+            for q in (qa, qb)
+        )
+    )
+    assert ra.status == rb.status == "completed" and ra.output_text and rb.output_text
+    first = exchange(q1, r1, " (image img_0)")
+    for question in (qa, qb):
+        seen = policy_asked(asked_log, question)
+        assert seen == f"Earlier in this conversation:\n{first}\nQuestion: {question}"
+
+
+async def test_only_an_ended_response_of_the_responses_api_is_continued(
+    client: openai.AsyncOpenAI,
+) -> None:
+    # Its run takes three turns of at least 400 ms: it is queued or running when continued.
+    running = await client.responses.create(model="hypereyes", input=asked(), background=True)
+    with pytest.raises(openai.ConflictError, match="still being answered") as busy:
+        await client.responses.create(
+            model="hypereyes", input="And then?", previous_response_id=running.id
+        )
+    assert busy.value.param == "previous_response_id"
+    await client.responses.cancel(running.id)
+    chat = await client.chat.completions.create(
+        model="hypereyes", messages=[{"role": "user", "content": "Who commanded STS-93?"}]
+    )
+    run_id = (chat.model_extra or {})["hypereyes"]["run_id"]
+    with pytest.raises(openai.BadRequestError, match="/v1/chat/completions, not /v1/responses"):
+        await client.responses.create(
+            model="hypereyes",
+            input="And then?",
+            previous_response_id="resp_" + run_id.removeprefix("run_"),
         )

@@ -26,6 +26,7 @@ from hypereyes.redis_client import RedisClient
 from hypereyes.stored import Taken
 from hypereyes_gateway import metrics
 from hypereyes_gateway.api import ImageInput
+from hypereyes_gateway.chain import Earlier, recorded
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.inputs import CheckedImage, Inputs
 from hypereyes_gateway.limits import Decision, Limits
@@ -66,6 +67,9 @@ class Ask:
     """Chat completions carry their context in the request: no session is kept."""
     tags: dict[str, str] = field(default_factory=dict)
     """Kept with the run, for the API it came by (a response's `background`, say)."""
+    earlier: Earlier | None = None
+    """What the question continues when its API keeps that with the runs, not in a session
+    (a response's chain, `chain.py`): the run is asked after it, and records its own."""
 
 
 @dataclass(frozen=True)
@@ -109,11 +113,10 @@ class Gateway:
         question = self._inputs.question(ask.question, param=ask.question_param)
         session = await self._session(key_id, ask.session_id, ask.session_param)
         await self._idle(session, ask.session_param)
-        self._inputs.count(len(session.images) + len(ask.images), param=ask.image_param)
-        history = self._inputs.context(
-            [*await self._earlier(session), *carried], param=ask.session_param
-        )
-        stored = await self._stored(session, ask.session_param)
+        earlier = ask.earlier or Earlier(session.images, await self._earlier(session))
+        self._inputs.count(len(earlier.images) + len(ask.images), param=ask.image_param)
+        history = self._inputs.context([*earlier.exchanges, *carried], param=ask.session_param)
+        stored = await self._stored(earlier.images, ask.session_param)
         # The run sees the session's images and the new ones: all within one pixel budget.
         stored_pixels = sum(pixels(data) or 0 for data in stored)
         checked = await self._images_of(
@@ -133,6 +136,8 @@ class Gateway:
         await self._store(key_id, run_id, _stored_bytes(question, history, images), ask.options)
         # The question as the client asked it: a follow-up's run asks it with its context.
         metadata = {**ask.tags, "key": key_id, "api": ask.api, "question": question}
+        if ask.earlier is not None:  # for whoever continues this run
+            metadata |= recorded(history, named, question)
         if ask.keep_session:
             metadata["session_id"] = session.id
             # The session names the run before the run exists: a race is refused here,
@@ -295,9 +300,9 @@ class Gateway:
                 exchanges.append((question, info.result.answer))
         return exchanges
 
-    async def _stored(self, session: Session, param: str) -> list[bytes]:
+    async def _stored(self, shas: Sequence[str], param: str) -> list[bytes]:
         images = []
-        for sha in session.images:
+        for sha in shas:
             data = await self._images.get(sha)
             if data is None:
                 raise ApiError(

@@ -2,7 +2,7 @@
 SDK's `client.responses` speaks it — plain, streamed, and in the background (`background:
 true` answers at once with the run queued behind it; `GET /v1/responses/{id}` reads it,
 `?stream=true&starting_after=N` resumes its events, `…/cancel` cancels it), and
-`previous_response_id` continuing the run's session."""
+`previous_response_id` continuing the chain of responses that ends at it (`chain.py`)."""
 
 import asyncio
 import contextlib
@@ -15,6 +15,7 @@ from pydantic import BaseModel
 from redis.exceptions import RedisError
 
 from hypereyes_gateway import sse, steps
+from hypereyes_gateway.chain import Earlier
 from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
@@ -65,7 +66,7 @@ async def create(
     model = app.settings.GATEWAY_MODEL
     check_model(body.model, model)
     chat = conversation(body.messages(), param="input")
-    session_id = await _session_of(gateway, key_id, body.previous_response_id)
+    earlier = await _continued(gateway, key_id, body.previous_response_id)
     asked = Asked(body.background, body.previous_response_id, body.max_output_tokens)
     options = run_options(body.temperature, body.top_p, body.seed)
     submitted = await gateway.submit(
@@ -74,13 +75,14 @@ async def create(
             question=chat.question,
             images=chat.images,
             options=options,
-            session_id=session_id,
             history=chat.history,
             api="responses",
             question_param="input",
             image_param="input_image",
             session_param="previous_response_id",
+            keep_session=False,
             tags=asked.tags(),
+            earlier=earlier,
         ),
     )
     run_id = submitted.run_id
@@ -186,19 +188,36 @@ async def _info(
         ) from None
 
 
-async def _session_of(gateway: Gateway, key_id: str, previous: str | None) -> str | None:
-    """The session a follow-up continues: its previous response's."""
+_ASKED_BY = {
+    "ask": "/v1/ask (its session goes on with `session_id`)",
+    "chat": "/v1/chat/completions",
+}
+
+
+async def _continued(gateway: Gateway, key_id: str, previous: str | None) -> Earlier:
+    """What a response continues: the chain that ends at its previous response, read from
+    that response's run alone (whatever else continued it). It must have ended."""
     if previous is None:
-        return None
-    info = await _info(gateway, key_id, previous, param="previous_response_id", to=" to continue")
-    session_id = info.request.metadata.get("session_id")
-    if session_id is None:
+        return Earlier()
+    param = "previous_response_id"
+    info = await _info(gateway, key_id, previous, param=param, to=" to continue")
+    api = info.request.metadata.get("api")
+    if api != "responses":
         raise ApiError(
             400,
-            f"the response {previous[:100]!r} can't be continued: it has no session",
-            param="previous_response_id",
+            f"the response {previous[:100]!r} can't be continued: its run was asked by "
+            f"{_ASKED_BY.get(api or '', 'another API')}, not /v1/responses",
+            param=param,
         )
-    return session_id
+    if info.result is None:
+        raise ApiError(
+            409,
+            f"the response {previous[:100]!r} is still being answered; continue it once it "
+            "has ended",
+            param=param,
+            reason="session_busy",
+        )
+    return Earlier.after(info)
 
 
 async def _stream(
