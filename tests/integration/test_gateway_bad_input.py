@@ -134,7 +134,9 @@ async def stored(redis: Redis) -> set[str]:
 
 # The table
 
-DEEP_JSON = b"[" * 100_000 + b"]" * 100_000
+DEEP_JSON = b"[" * 4_000 + b"]" * 4_000
+"""Past every parser's depth, within the objects and arrays a body may hold."""
+WIDE_JSON = b"[" + b",".join([b"{}"] * 100_000) + b"]"
 Json = Callable[[Stack], Any]
 Files = Callable[[], list[tuple[str, tuple[str, bytes, str]]]]
 
@@ -729,6 +731,22 @@ CASES = [
         400,
         "not valid JSON",
         id="chat-not-json",
+    ),
+    # A body of many small values, refused before it is parsed (GATEWAY_MAX_JSON_OBJECTS).
+    pytest.param(
+        Req(
+            content=lambda: b'{"model": "hypereyes", "messages": ' + WIDE_JSON + b"}",
+            path="/v1/chat/completions",
+        ),
+        413,
+        "the JSON body has more than 4,096 objects and arrays",
+        id="chat-too-many-values",
+    ),
+    pytest.param(
+        Req(content=lambda: b'{"question": "q", "images": [' + b"1," * 70_000 + b"1]}"),
+        413,
+        "the JSON body has more than 65,536 values",
+        id="too-many-values",
     ),
     # JSON nested past any parser's depth: a 400 that says so, not a crash.
     pytest.param(

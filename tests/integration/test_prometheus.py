@@ -45,6 +45,7 @@ ALERTS = {
     "GatewayErrors",
     "RunsFailing",
     "ServiceTokenRefused",
+    "RedisFull",
 }
 METRICS_MODULES = (
     "hypereyes_gateway.metrics",

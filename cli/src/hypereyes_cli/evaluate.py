@@ -3,6 +3,8 @@
 hypereyes eval run demo/bench/demo.jsonl --out results.jsonl          # the local stack
 hypereyes eval judge results.jsonl --judge-url URL --judge-model M    # judge again
 hypereyes eval report results.jsonl --compare before.jsonl            # tables, plots
+hypereyes eval recordings                                             # recorded namespaces
+hypereyes eval forget eval-demo                                       # delete one
 """
 
 import argparse
@@ -12,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import get_args
 
+import httpx
 from pydantic import ValidationError
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -32,6 +35,7 @@ from hypereyes_eval.runner import (
 )
 from hypereyes_search.api import CacheControl
 
+LOCAL_URL = "http://127.0.0.1:8080"
 WIDTH = 120
 """Of output that is not a terminal (a file, a pipe), where rich would wrap at 80."""
 console = Console(stderr=True, width=None if sys.stderr.isatty() else WIDTH)
@@ -54,7 +58,7 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     run.add_argument("--format", choices=FORMATS, help="default: from the file")
     run.add_argument("--images-root", type=Path, help="default: the benchmark's folder")
     run.add_argument("--out", type=Path, required=True, help="results JSONL (resumed if there)")
-    run.add_argument("--base-url", default=os.environ.get("HYPEREYES_URL", "http://127.0.0.1:8080"))
+    run.add_argument("--base-url", default=os.environ.get("HYPEREYES_URL", LOCAL_URL))
     run.add_argument("--api-key", help="default: HYPEREYES_API_KEY, or `hypereyes up`'s key")
     run.add_argument("--concurrency", type=positive, default=8, help="items asked at once")
     run.add_argument(
@@ -86,6 +90,14 @@ def add_parser(commands: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     report.add_argument("--compare", type=Path, help="another results file, side by side")
     report.add_argument("--markdown", type=Path, help="default: RESULTS with .md")
     report.add_argument("--html", type=Path, help="default: RESULTS with .html")
+    listed = verbs.add_parser("recordings", help="the namespaces this key recorded (--record)")
+    forget = verbs.add_parser(
+        "forget", help="delete a recorded namespace: its searches, and their bytes stored"
+    )
+    forget.add_argument("namespace", help="as `hypereyes eval recordings` lists it")
+    for verb in (listed, forget):
+        verb.add_argument("--base-url", default=os.environ.get("HYPEREYES_URL", LOCAL_URL))
+        verb.add_argument("--api-key", help="default: HYPEREYES_API_KEY, or `hypereyes up`'s key")
 
 
 def positive(text: str) -> int:
@@ -117,6 +129,8 @@ def main(args: argparse.Namespace) -> None:
             asyncio.run(_run(args))
         elif args.verb == "judge":
             asyncio.run(_judge(args))
+        elif args.verb in ("recordings", "forget"):
+            _recordings(args)
         else:
             _report(args)
     except (EvalError, EvaluationError, AskError, records.ResultsError) as exc:
@@ -217,6 +231,41 @@ async def _judge(args: argparse.Namespace) -> None:
     await judge.aclose()
     records.rewrite(args.results, results)
     print_report(results, _tables())
+
+
+def _recordings(args: argparse.Namespace) -> None:
+    key = api_key(args.api_key, flag="--api-key")
+    headers = {"Authorization": f"Bearer {key}"}
+    path = "/v1/recordings" + (f"/{args.namespace}" if args.verb == "forget" else "")
+    try:
+        with httpx.Client(base_url=args.base_url, headers=headers, timeout=60) as http:
+            answer = http.request("DELETE" if args.verb == "forget" else "GET", path)
+    except httpx.HTTPError as exc:
+        raise EvalError(f"can't reach {args.base_url}: {exc}") from None
+    if answer.status_code != 200:
+        raise EvalError(f"{answer.status_code}: {_message(answer)}")
+    if args.verb == "forget":
+        gone = answer.json()
+        print(
+            f"forgot the recorded namespace {args.namespace!r}: {gone['searches']} searches, "
+            f"{gone['bytes'] / 1e6:.2f} MB freed"
+        )
+        return
+    found = answer.json()["recordings"]
+    if not found:
+        print("this key has no recorded namespaces")
+    for recording in found:
+        print(
+            f"{recording['namespace']}\t{recording['searches']} searches\t"
+            f"{recording['bytes'] / 1e6:.2f} MB"
+        )
+
+
+def _message(answer: httpx.Response) -> str:
+    try:
+        return str(answer.json()["error"]["message"])
+    except (ValueError, KeyError, TypeError):
+        return answer.text[:300]
 
 
 def _report(args: argparse.Namespace) -> None:

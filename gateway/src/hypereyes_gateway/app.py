@@ -19,7 +19,7 @@ from hypereyes_gateway.inputs import Inputs
 from hypereyes_gateway.openai import responses_router
 from hypereyes_gateway.openai import router as openai
 from hypereyes_gateway.request_metrics import RequestMetrics
-from hypereyes_gateway.routes import ask, health, runs, viewer
+from hypereyes_gateway.routes import ask, health, recordings, runs, viewer
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.client import OrchestratorClient
 
@@ -67,7 +67,7 @@ def create_app(settings: GatewaySettings) -> FastAPI:
     )
     errors.install(app)
     mount_metrics(app)
-    routers = (ask, runs, openai, responses_router, health, viewer)
+    routers = (ask, runs, recordings, openai, responses_router, health, viewer)
     for module in routers:
         app.include_router(module.router)
     return app

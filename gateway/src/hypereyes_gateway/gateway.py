@@ -106,6 +106,7 @@ class Gateway:
     async def submit(self, key_id: str, ask: Ask) -> Submitted:
         """Check, admit and queue `ask`."""
         self._may_record(ask.options)
+        ask.options = _owned(ask.options, key_id)
         # What the request itself carries, bounded before it counts against the key.
         carried = self._inputs.context(ask.history, param=ask.question_param)
         self._inputs.count(len(ask.images), param=ask.image_param)
@@ -326,6 +327,17 @@ class Gateway:
         refusal = admit(backlog, self._settings.GATEWAY_MAX_BACKLOG, timeout_s)
         if refusal is not None:
             raise refusal
+
+
+def _owned(options: RunOptions, key_id: str) -> RunOptions:
+    """An evaluation's namespace is the key's own, whatever the client said its owner was:
+    another key's replay of the same name reads another namespace (`hypereyes_search.
+    recordings`)."""
+    cache = options.search_cache
+    if cache is None:
+        return options
+    owned = cache.model_copy(update={"owner": key_id})
+    return options.model_copy(update={"search_cache": owned})
 
 
 def admit(backlog: Backlog, max_backlog: int, timeout_s: float) -> ApiError | None:

@@ -137,6 +137,11 @@ class StoredBytes:
             return 0
         return int(await self._forget(keys=_keys(key_id), args=list(items)))
 
+    async def bytes_of(self, key_id: str, item: str) -> int:
+        """What one item of the key holds (0 once expired or forgotten)."""
+        value = await self._redis.hget(BYTES_KEY.format(key_id), item)
+        return int(value or 0)
+
     async def held(self, key_id: str) -> int:
         """What the key holds now, in bytes."""
         return int(await self._held(keys=_keys(key_id), args=[]))

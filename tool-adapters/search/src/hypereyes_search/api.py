@@ -79,6 +79,12 @@ class CacheControl(_Strict):
     namespace: Annotated[str, Field(pattern=r"^[A-Za-z0-9._-]{1,64}$")] = Field(
         description="Letters, digits, `.`, `_`, `-`; one per benchmark, say."
     )
+    owner: Annotated[str | None, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = Field(
+        default=None,
+        description="Whose namespace it is: the gateway sets the caller's key id here "
+        "(whatever a client sent), so a key records and replays its own namespaces only; "
+        "its recorded bytes count against that key.",
+    )
 
 
 class SearchRequest(_Strict):

@@ -28,6 +28,7 @@ from hypereyes_search.backends.serpapi import SerpApiBackend
 from hypereyes_search.cache import SearchCache
 from hypereyes_search.limiter import InflightLimiter
 from hypereyes_search.public import create_public_app
+from hypereyes_search.recordings import Recordings
 from hypereyes_search.service import InvalidEntry, SearchService
 from hypereyes_search.settings import SearchSettings
 from hypereyes_search.signing import ImageURLSigner
@@ -97,7 +98,7 @@ def _build(settings: SearchSettings) -> _State:
         },
     )
     flights = SingleFlight(cache, wait_s=settings.flight_wait_s)
-    service = SearchService(settings, backend, cache, flights, images)
+    service = SearchService(settings, backend, cache, flights, images, recordings=Recordings(redis))
     return _State(redis, limiter, backend, images, signer, service)
 
 

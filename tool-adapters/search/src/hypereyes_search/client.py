@@ -36,6 +36,19 @@ from hypereyes_search.api import (
     SearchResponse,
     TextEntry,
 )
+from hypereyes_search.recordings import Recording, Recordings
+
+__all__ = [
+    "CacheControl",
+    "Recording",
+    "Recordings",
+    "SearchClient",
+    "SearchClientError",
+    "image_bytes",
+    "image_ref",
+    "text",
+]
+"""Beside the HTTP client, `Recordings`: an API key's recorded searches, in Redis."""
 
 log = logging.getLogger(__name__)
 

@@ -13,6 +13,7 @@ from hypereyes.images import ImageError, peek_image
 from hypereyes.imagestore import ImageStore
 from hypereyes_search import metrics
 from hypereyes_search.api import (
+    CacheControl,
     EntryError,
     EntryResult,
     ImageData,
@@ -24,6 +25,7 @@ from hypereyes_search.api import (
 )
 from hypereyes_search.backends import Backend, BackendError, ImageQuery
 from hypereyes_search.cache import CachedResult, CacheMode, Kind, SearchCache, normalize_query
+from hypereyes_search.recordings import Recordings, space
 from hypereyes_search.settings import SearchSettings
 from hypereyes_search.singleflight import SingleFlight
 
@@ -48,6 +50,10 @@ class InvalidEntry(ValueError):
         self.message = message
 
 
+RECORD_OVERHEAD = 64
+"""A recorded result's bytes beyond its items' JSON: its timestamp, Redis's per-key cost."""
+
+
 @dataclass(frozen=True)
 class _Prepared:
     kind: Kind
@@ -64,8 +70,11 @@ class SearchService:
         cache: SearchCache,
         flights: SingleFlight,
         images: ImageStore,
+        *,
+        recordings: Recordings,
     ) -> None:
         self._settings = settings
+        self._recordings = recordings
         self._backend = backend
         self._cache = cache
         self._flights = flights
@@ -97,7 +106,7 @@ class SearchService:
         ]
         misses = [i for i, result in enumerate(results) if result is None]
         answered = await asyncio.gather(
-            *(self._miss(prepared[i], request.top_k, mode) for i in misses)
+            *(self._miss(prepared[i], request.top_k, mode, request.cache) for i in misses)
         )
         for i, result in zip(misses, answered, strict=True):
             results[i] = result
@@ -105,7 +114,8 @@ class SearchService:
 
     async def _prepare(self, request: SearchRequest) -> list[_Prepared]:
         """Validate every entry (decoding images concurrently) before anything is searched."""
-        namespace = request.cache.namespace if request.cache else None
+        cache = request.cache
+        namespace = space(cache.owner, cache.namespace) if cache else None
         prepared: list[_Prepared | None] = []
         for index, entry in enumerate(request.entries):
             prepared.append(
@@ -177,7 +187,9 @@ class SearchService:
             items=cached.items, cached=True, backend=self._backend.name, latency_ms=lookup_ms
         )
 
-    async def _miss(self, entry: _Prepared, top_k: int, mode: CacheMode) -> EntryResult:
+    async def _miss(
+        self, entry: _Prepared, top_k: int, mode: CacheMode, cache: CacheControl | None
+    ) -> EntryResult:
         started = time.monotonic()
         metrics.CACHE_MISSES.labels(entry.kind).inc()
         outcome = "ok"
@@ -197,6 +209,8 @@ class SearchService:
             )
             if shared:
                 metrics.SINGLEFLIGHT_SHARED.labels(entry.kind).inc()
+            elif mode == "record" and cache is not None and cache.owner is not None:
+                await self._recorded(cache.owner, cache.namespace, entry.key, items)
             return self._result(started, items=items, cached=shared)
         except BackendError as exc:
             outcome = exc.type
@@ -208,6 +222,14 @@ class SearchService:
             return self._result(started, error=EntryError(type="internal_error", message=message))
         finally:
             metrics.REQUESTS.labels(self._backend.name, entry.kind, outcome).inc()
+
+    async def _recorded(
+        self, owner: str, namespace: str, key: str, items: list[SearchItem]
+    ) -> None:
+        """This caller recorded the result (it led the flight): the owner's to list, delete
+        and be counted for; its size as stored, about."""
+        nbytes = len(key) + sum(len(item.model_dump_json()) for item in items) + RECORD_OVERHEAD
+        await self._recordings.add(owner, namespace, key, nbytes)
 
     async def _fetch(self, entry: _Prepared, top_k: int) -> list[SearchItem]:
         with _tracer.start_as_current_span(
