@@ -1,0 +1,165 @@
+"""Two keys on one stack: one asks normally, the other abuses the gateway in every way the
+review found at once — parallel submits past its run limit, big uploads past its bytes
+stored, bodies of many small values, half-open connections, floods of crop reads. For
+`tests/integration/test_fairness.py` (what must hold) and `gateway/bench/bench_fairness.py`
+(the normal key's latency, alone and beside the abuse, in one run)."""
+
+import asyncio
+import base64
+import io
+import socket
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import httpx
+import numpy as np
+from PIL import Image
+
+from demo.mosaics import HERE, MOSAICS
+from tests.stack import Stack
+
+NORMAL, ABUSIVE = 1, 0
+"""The keys of `tests.stack` each plays."""
+ENV: dict[str, int] = {
+    "GATEWAY_MAX_CONCURRENT_RUNS": 4,
+    "GATEWAY_RATE_LIMIT_RPM": 100_000,
+    "GATEWAY_MAX_KEY_STORED_MB": 40,
+}
+"""The gateway's limits in the scenario (its rate high, so the other budgets are tried)."""
+HALF_OPEN = 200
+ITEM = b'{"role": "user", "content": "x"}'
+HUGE = b'{"model": "hypereyes", "input": [' + b",".join([ITEM] * 540_000) + b"]}"
+
+
+@dataclass
+class Abuse:
+    statuses: Counter[int] = field(default_factory=Counter)
+    without_retry_after: int = 0
+    """429s and 503s that did not say when to come back."""
+    errors: Counter[str] = field(default_factory=Counter)
+    """Requests that got no answer at all, by exception."""
+
+    def saw(self, reply: httpx.Response) -> None:
+        self.statuses[reply.status_code] += 1
+        if reply.status_code in (429, 503) and "retry-after" not in reply.headers:
+            self.without_retry_after += 1
+
+
+def noise_png(side: int, seed: int) -> bytes:
+    pixels = np.random.default_rng(seed).integers(0, 256, (side, side, 3), dtype=np.uint8)
+    out = io.BytesIO()
+    Image.fromarray(pixels).save(out, format="PNG", compress_level=1)
+    return out.getvalue()
+
+
+def mosaic_ask() -> dict[str, object]:
+    mosaic = MOSAICS[0]
+    image = base64.b64encode((HERE / mosaic.file).read_bytes()).decode()
+    return {"question": mosaic.question, "images": [{"data": image}]}
+
+
+async def normal_asks(hx: Stack, count: int) -> list[float]:
+    """The normal key's asks, one after another: each one's seconds to its answer."""
+    took = []
+    async with httpx.AsyncClient(base_url=hx.gateway, timeout=120) as http:
+        for _ in range(count):
+            began = time.perf_counter()
+            reply = await http.post("/v1/ask", json=mosaic_ask(), headers=hx.headers(NORMAL))
+            reply.raise_for_status()
+            assert reply.json()["status"] == "completed", reply.text[:300]
+            took.append(time.perf_counter() - began)
+    return took
+
+
+async def crops_of_a_run(hx: Stack, http: httpx.AsyncClient) -> list[str]:
+    """A completed run of the abusive key's, and the paths of its crops."""
+    reply = await http.post("/v1/ask", json=mosaic_ask(), headers=hx.headers(ABUSIVE))
+    reply.raise_for_status()
+    run = reply.json()["id"]
+    count = reply.json()["images"]  # the input and the crops its turns cut
+    assert count > 1, reply.text[:300]
+    return [f"/v1/runs/{run}/images/img_{n}" for n in range(1, count)]
+
+
+async def abuse(hx: Stack, started: asyncio.Event, until: asyncio.Event) -> Abuse:
+    """Every abuse at once, over and over, from `started` until `until` is set."""
+    seen = Abuse()
+    headers = hx.headers(ABUSIVE)
+    big = [("image", (f"noise-{n}.png", noise_png(1400, n), "image/png")) for n in range(2)]
+    host, port = hx.gateway.removeprefix("http://").rsplit(":", 1)
+    limits = httpx.Limits(max_connections=400, max_keepalive_connections=100)
+    async with httpx.AsyncClient(base_url=hx.gateway, timeout=120, limits=limits) as http:
+        crops = await crops_of_a_run(hx, http)
+
+        async def forever(send: object) -> None:
+            while not until.is_set():
+                try:
+                    replies = await send()  # type: ignore[operator]
+                except httpx.HTTPError as exc:
+                    seen.errors[type(exc).__name__] += 1
+                    continue
+                for reply in replies:
+                    seen.saw(reply)
+
+        async def submits() -> list[httpx.Response]:
+            body = {"model": "hypereyes", "input": "What is this?", "background": True}
+            return list(
+                await asyncio.gather(
+                    *(http.post("/v1/responses", json=body, headers=headers) for _ in range(20))
+                )
+            )
+
+        async def uploads() -> list[httpx.Response]:
+            form = {"question": "What is in these pictures?"}
+            return [await http.post("/v1/ask", data=form, files=big, headers=headers, timeout=5)]
+
+        async def bodies() -> list[httpx.Response]:
+            json = {**headers, "Content-Type": "application/json"}
+            return [await http.post("/v1/responses", content=HUGE, headers=json)]
+
+        async def crop_flood() -> list[httpx.Response]:
+            return list(
+                await asyncio.gather(*(http.get(path, headers=headers) for path in crops * 20))
+            )
+
+        sockets = half_open(host, int(port))
+        started.set()
+        try:
+            await asyncio.gather(*map(forever, (submits, uploads, bodies, crop_flood)))
+        finally:
+            for sock in sockets:
+                sock.close()
+    return seen
+
+
+def half_open(host: str, port: int) -> list[socket.socket]:
+    """Connections that send half a request head and then nothing."""
+    sockets = []
+    for _ in range(HALF_OPEN):
+        sock = socket.create_connection((host, port), timeout=5)
+        sock.sendall(b"POST /v1/ask HTTP/1.1\r\nHost: x\r\nContent-Le")
+        sockets.append(sock)
+    return sockets
+
+
+def p95(values: list[float]) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(0.95 * (len(ordered) - 1)))]
+
+
+async def scenario(hx: Stack, asks: int) -> tuple[list[float], list[float], Abuse]:
+    """The normal key's asks alone, then beside the abuse; what the abusive key got."""
+    alone = await normal_asks(hx, asks)
+    started, until = asyncio.Event(), asyncio.Event()
+    abusing = asyncio.create_task(abuse(hx, started, until))
+    began = asyncio.create_task(started.wait())
+    await asyncio.wait([abusing, began], return_when=asyncio.FIRST_COMPLETED)
+    if abusing.done():  # it failed before it began: say why
+        began.cancel()
+        await abusing
+    try:
+        beside = await normal_asks(hx, asks)
+    finally:
+        until.set()
+    return alone, beside, await abusing
