@@ -17,6 +17,7 @@ from pydantic import ValidationError
 from uvicorn.config import STARTUP_FAILURE
 
 from hypereyes import multiprocess
+from hypereyes.connection_limits import ConnectionLimits, DescriptorsShort, fit_descriptors
 from hypereyes.redis_client import RedisAccessDenied, check_access
 from hypereyes.settings import ServiceSettings
 from hypereyes.telemetry import setup_logging, setup_tracing
@@ -26,11 +27,14 @@ S = TypeVar("S", bound=ServiceSettings)
 
 @dataclass(frozen=True)
 class Listener:
-    """A further port of a service's process, and the app it serves."""
+    """A further port of a service's process, and the app it serves; `name` names it in
+    the connection metrics, `max_connections` is its cap (default: HTTP_MAX_CONNECTIONS)."""
 
     app: FastAPI
     host: str
     port: int
+    name: str
+    max_connections: int | None = None
 
 
 KEEP_ALIVE_S = 75
@@ -51,6 +55,10 @@ class Service(Generic[S]):
     `listeners` are further ports the process serves beside its own, each with an app of
     its own made with the main one (sharing its state, started and stopped with it): the
     search adapter's public listener, which answers signed images and nothing else.
+
+    Every listener bounds its connections (`hypereyes.connection_limits`): the time a
+    request's head and body may take to arrive, and how many may be open, each with a cap
+    of its own, so that one listener's flood never takes what another needs.
     """
 
     package: str
@@ -132,24 +140,36 @@ def _run(
     listeners: Sequence[Listener] = (),
     **processes: Any,
 ) -> None:
+    main_limits = _limits("main", settings.HTTP_MAX_CONNECTIONS, settings)
+    further = [
+        _limits(listener.name, listener.max_connections or settings.HTTP_MAX_CONNECTIONS, settings)
+        for listener in listeners
+    ]
+    try:
+        fit_descriptors([main_limits, *further])
+    except DescriptorsShort as exc:
+        sys.exit(f"invalid configuration: {exc}")
     options: dict[str, Any] = {
         "host": settings.HOST,
         "port": settings.PORT,
         "log_level": settings.LOG_LEVEL.lower(),
         "access_log": False,
         "timeout_keep_alive": KEEP_ALIVE_S,
+        # None of our services serves WebSockets: an upgraded connection would leave the
+        # limits' protocol, so an `Upgrade` is answered as plain HTTP.
+        "ws": "none",
     }
     if not listeners:
-        uvicorn.run(app, **options, **processes)
+        uvicorn.run(app, **options | _bound(main_limits), **processes)
         return
     others = [
         uvicorn.Server(
             # No lifespan: the main app's owns what they share.
-            uvicorn.Config(listener.app, **options | _at(listener), lifespan="off")
+            uvicorn.Config(listener.app, **options | _at(listener) | _bound(limits), lifespan="off")
         )
-        for listener in listeners
+        for listener, limits in zip(listeners, further, strict=True)
     ]
-    main = _Main(uvicorn.Config(app, **options), others)
+    main = _Main(uvicorn.Config(app, **options | _bound(main_limits)), others)
     with asyncio.Runner(loop_factory=main.config.get_loop_factory()) as runner:
         runner.run(_serve_all(main, others))
     if not main.started:
@@ -158,6 +178,19 @@ def _run(
 
 def _at(listener: Listener) -> dict[str, Any]:
     return {"host": listener.host, "port": listener.port}
+
+
+def _limits(name: str, max_connections: int, settings: ServiceSettings) -> ConnectionLimits:
+    return ConnectionLimits(
+        listener=name,
+        max_connections=max_connections,
+        header_timeout_s=settings.HTTP_HEADER_TIMEOUT_S,
+        body_timeout_s=settings.HTTP_BODY_TIMEOUT_S,
+    )
+
+
+def _bound(limits: ConnectionLimits) -> dict[str, Any]:
+    return {"http": limits.protocol(), "backlog": limits.backlog}
 
 
 class _Main(uvicorn.Server):

@@ -32,6 +32,22 @@ class ServiceSettings(BaseSettings):
     REDIS_SOCKET_TIMEOUT_S: Annotated[float, Field(gt=0)] = Field(
         5.0, description="Timeout of one Redis command and of connecting."
     )
+    HTTP_HEADER_TIMEOUT_S: Annotated[float, Field(gt=0)] = Field(
+        10.0,
+        description="Longest time for a request's head (request line and headers) to arrive "
+        "whole, from the connection's opening or a next request's first byte; then a 408 and "
+        "the connection is closed.",
+    )
+    HTTP_BODY_TIMEOUT_S: Annotated[float, Field(gt=0)] = Field(
+        30.0,
+        description="Longest silence between two pieces of a request's body (not the whole "
+        "body's time); then a 408 where no response has begun, and the connection is closed.",
+    )
+    HTTP_MAX_CONNECTIONS: Annotated[int, Field(ge=1)] = Field(
+        4096,
+        description="Connections open at once on each of the process's listeners; one more "
+        "is answered 503 and closed as it is accepted.",
+    )
     OTEL_EXPORTER_OTLP_ENDPOINT: str | None = Field(
         None, description="OTLP/HTTP collector base URL; traces are exported only when set."
     )

@@ -12,7 +12,15 @@ from hypereyes_search.settings import SearchSettings
 
 def _public(settings: SearchSettings, app: FastAPI) -> list[Listener]:
     host = settings.SEARCH_PUBLIC_HOST or settings.HOST
-    return [Listener(app.state.public_app, host, settings.SEARCH_PUBLIC_PORT)]
+    return [
+        Listener(
+            app.state.public_app,
+            host,
+            settings.SEARCH_PUBLIC_PORT,
+            name="public",
+            max_connections=settings.SEARCH_PUBLIC_MAX_CONNECTIONS,
+        )
+    ]
 
 
 if __name__ == "__main__":

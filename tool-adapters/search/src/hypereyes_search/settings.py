@@ -68,6 +68,12 @@ class SearchSettings(ServiceSettings):
     SEARCH_PUBLIC_HOST: str | None = Field(
         None, description="Interface of the public listener (default: HOST)."
     )
+    SEARCH_PUBLIC_MAX_CONNECTIONS: Annotated[int, Field(ge=1)] = Field(
+        256,
+        description="Connections open at once on the public listener (HTTP_MAX_CONNECTIONS "
+        "is the internal one's): a cap of its own, so that the internet's connections never "
+        "take the descriptors the search API needs.",
+    )
     PUBLIC_BASE_URL: str | None = Field(
         None,
         description="Base URL where SerpAPI reaches the public listener (default: its own "
