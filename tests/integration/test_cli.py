@@ -12,8 +12,10 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from hypereyes_cli.supervisor import free_port, port_is_free, wait_until
+from hypereyes_cli.up import _examples
 
 HYPEREYES = [sys.executable, "-m", "hypereyes_cli"]
 ROOT = Path(__file__).resolve().parents[2]
@@ -138,3 +140,40 @@ def test_up_reports_an_unreachable_redis() -> None:
     )
     assert result.returncode != 0
     assert "is not reachable" in result.stderr
+
+
+@pytest.mark.parametrize("key", [None, "hx-dev-printed-key"])
+def test_up_examples_send_the_key_once_a_shell_has_read_them(
+    key: str | None, tmp_path: Path
+) -> None:
+    """The examples as bash reads them, with HYPEREYES_API_KEY set: `curl` and `openai`
+    stand-ins say what key they were given (no key is ever a literal `$HYPEREYES_API_KEY`)."""
+    printed = _examples("http://127.0.0.1:1", key)
+    expected = key or "hx-key-from-the-environment"
+    env = {**os.environ, "HYPEREYES_API_KEY": "hx-key-from-the-environment"}
+    lines = printed.splitlines()
+    start = next(n for n, line in enumerate(lines) if line.strip().startswith("curl "))
+    curl = "\n".join(lines[start : start + 2])  # the command and its continuation line
+    stand_in = 'curl() { printf "%s\\n" "$@"; }\n'
+    said = subprocess.run(
+        ["bash", "-c", stand_in + curl], capture_output=True, text=True, env=env, check=True
+    )
+    assert f"Authorization: Bearer {expected}" in said.stdout.splitlines(), said.stdout
+    (tmp_path / "openai.py").write_text(
+        "class OpenAI:\n"
+        "    def __init__(self, base_url, api_key):\n"
+        "        print(f'api_key={api_key}')\n"
+        "        raise SystemExit(0)\n"
+    )
+    heredoc = printed[printed.index(".venv/bin/python - <<'PY'") :]
+    heredoc = heredoc.replace(".venv/bin/python", shlex.quote(sys.executable), 1)
+    ran = subprocess.run(
+        ["bash", "-c", heredoc],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**env, "PYTHONPATH": str(tmp_path)},
+        check=False,
+    )
+    assert ran.returncode == 0, ran.stderr
+    assert ran.stdout.splitlines() == [f"api_key={expected}"]

@@ -63,15 +63,25 @@ def dev_key() -> str:
 
 
 def _examples(gateway_url: str, key: str | None) -> str:
-    auth = key or "$HYPEREYES_API_KEY"
-    return f"""try:
-  curl -s {gateway_url}/v1/ask -H 'Authorization: Bearer {auth}' \\
+    """Commands to paste into a shell. With no `key` (HYPEREYES_API_KEYS was set: the keys
+    are the user's), they read HYPEREYES_API_KEY: in double quotes for the shell to expand,
+    from `os.environ` in the Python (its heredoc is quoted: the shell expands nothing)."""
+    if key is None:
+        header = '"Authorization: Bearer $HYPEREYES_API_KEY"'
+        api_key = 'os.environ["HYPEREYES_API_KEY"]'
+        intro = "try, with HYPEREYES_API_KEY set to one of your keys:"
+    else:
+        header = shlex.quote(f"Authorization: Bearer {key}")
+        api_key = repr(key)
+        intro = "try:"
+    return f"""{intro}
+  curl -s {gateway_url}/v1/ask -H {header} \\
     -F image=@{DEMO_IMAGE} -F question={shlex.quote(DEMO_QUESTION)}
   .venv/bin/hypereyes ask {DEMO_IMAGE} {shlex.quote(DEMO_QUESTION)}
   .venv/bin/python - <<'PY'
-import base64, openai
+import base64, os, openai
 image = base64.b64encode(open("{DEMO_IMAGE}", "rb").read()).decode()
-client = openai.OpenAI(base_url="{gateway_url}/v1", api_key="{auth}")
+client = openai.OpenAI(base_url="{gateway_url}/v1", api_key={api_key})
 reply = client.chat.completions.create(model="hypereyes", messages=[{{"role": "user", "content": [
     {{"type": "text", "text": "{DEMO_QUESTION}"}},
     {{"type": "image_url", "image_url": {{"url": "data:image/jpeg;base64," + image}}}}]}}])
