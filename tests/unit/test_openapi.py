@@ -104,15 +104,25 @@ def test_a_run_stream_documents_every_events_data(
     spec: dict[str, Any], method: str, path: str
 ) -> None:
     media = spec["paths"][path][method]["responses"]["200"]["content"]["text/event-stream"]
-    documented = media["x-events"]
-    # /v1/ask opens with run.queued, the run as queued, before the run's own events.
+    branches = media["itemSchema"]["oneOf"]
+    documented = {branch["properties"]["event"]["const"]: branch for branch in branches}
+    # /v1/ask opens with run.queued, the run as queued, before the run's own events; a
+    # stream cut off ends with stream.error.
     opening = ["run.queued"] if path == "/v1/ask" else []
-    assert list(documented) == opening + list(get_args(EventType))
+    assert list(documented) == [*opening, *get_args(EventType), "stream.error"]
+
+    def data(kind: str) -> Any:
+        return resolve(spec, documented[kind]["properties"]["data"]["contentSchema"]["$ref"])
+
     if opening:
-        assert set(documented["run.queued"]["properties"]) == set(AskResponse.model_fields)
+        assert set(data("run.queued")["properties"]) == set(AskResponse.model_fields)
+        assert "id" not in documented["run.queued"]["required"]
     for kind, model in EVENT_MODELS.items():
         shown = AskResponse if kind == "run.finished" else model
-        assert set(documented[kind]["properties"]) == set(shown.model_fields), kind
-    assert "$ref" not in str(documented), "the events' schemas are inline"
-    regions = documented["tool.started"]["properties"]["regions"]
-    assert "image_id" in str(regions) and "box" in str(regions)
+        assert set(data(kind)["properties"]) == set(shown.model_fields), kind
+        assert "id" in documented[kind]["required"], kind
+    assert set(data("stream.error")["properties"]) == {"message", "run_id"}
+    regions = resolve(
+        spec, data("tool.started")["properties"]["regions"]["anyOf"][0]["items"]["$ref"]
+    )
+    assert {"image_id", "box"} <= set(regions["properties"])

@@ -108,6 +108,15 @@ class AskResponse(BaseModel):
         self.trajectory = result.trajectory if trajectory else None
 
 
+class StreamError(BaseModel):
+    """The data of `stream.error`, the last event of a run's stream cut off before the run
+    ended (the client read too slowly, or the store failed: `message` says to resume with
+    `Last-Event-ID`; the run goes on), or whose run is gone."""
+
+    message: str
+    run_id: str
+
+
 class RunListItem(BaseModel):
     """One of a key's recent runs, as `GET /v1/runs` lists it."""
 

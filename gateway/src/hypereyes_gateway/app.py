@@ -10,7 +10,7 @@ from fastapi import FastAPI
 from hypereyes.body_limit import BodySizeLimit, JsonShape
 from hypereyes.redis_client import create_redis
 from hypereyes.telemetry import mount_metrics
-from hypereyes_gateway import __version__, errors
+from hypereyes_gateway import __version__, errors, openapi
 from hypereyes_gateway.auth import KeyRing
 from hypereyes_gateway.deps import Parts, parts_of
 from hypereyes_gateway.fetch import ImageFetcher
@@ -66,6 +66,7 @@ def create_app(settings: GatewaySettings) -> FastAPI:
         error_body=errors.body_for,
     )
     errors.install(app)
+    openapi.install(app)
     mount_metrics(app)
     routers = (ask, runs, recordings, openai, responses_router, health, viewer)
     for module in routers:

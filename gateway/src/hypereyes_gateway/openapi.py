@@ -2,16 +2,27 @@
 errors each route answers, with their body (OpenAI's on the OpenAI paths), streams, and
 request bodies a route reads itself."""
 
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, get_args
 
+from fastapi import FastAPI
+from fastapi.encoders import jsonable_encoder
 from pydantic import BaseModel
+from pydantic.json_schema import models_json_schema
 
 from hypereyes.errors import ErrorResponse
 from hypereyes.openai_chat import OpenAIErrorResponse
-from hypereyes_gateway.api import AskResponse
+from hypereyes_gateway.api import AskResponse, StreamError
+from hypereyes_gateway.openai.protocol import Chunk
+from hypereyes_gateway.openai.responses_protocol import RESPONSE_EVENTS
 from hypereyes_orchestrator.events import EVENT_MODELS
 
 Responses = dict[int | str, dict[str, Any]]
+OPENAPI_VERSION = "3.2.0"
+"""3.2, for its `itemSchema`: what each event of a stream is (3.1 has no field for it)."""
+COMPONENTS = "#/components/schemas/"
+DONE = "[DONE]"
+"""The data of OpenAI's last event."""
 
 _RETRY_AFTER = {
     "Retry-After": {
@@ -66,31 +77,152 @@ def openai_errors(*statuses: int) -> Responses:
     }
 
 
-def event_stream(description: str) -> Responses:
-    """A 200 that is (also) a stream of Server-Sent Events."""
+@dataclass(frozen=True)
+class Event:
+    """One kind of event of a stream: its `event:` (None: the stream's events name none,
+    as OpenAI's chat chunks), its `data:` (JSON of a model, of one of several models, or a
+    literal string) and whether it has an `id:`."""
+
+    event: str | None
+    data: type[BaseModel] | tuple[type[BaseModel], ...] | str
+    id: bool = False
+
+    @property
+    def models(self) -> tuple[type[BaseModel], ...]:
+        return () if isinstance(self.data, str) else _models(self.data)
+
+
+def _models(data: type[BaseModel] | tuple[type[BaseModel], ...]) -> tuple[type[BaseModel], ...]:
+    return data if isinstance(data, tuple) else (data,)
+
+
+_RUN_EVENTS = tuple(
+    Event(kind, AskResponse if kind == "run.finished" else model, id=True)
+    for kind, model in EVENT_MODELS.items()
+)
+RUN_STREAM = (*_RUN_EVENTS, Event("stream.error", StreamError))
+"""A run's events, each `id:` its stream id (for `Last-Event-ID`), `run.finished` carrying
+the run as `GET /v1/runs/{id}` answers it; or, cut off, `stream.error` last."""
+ASK_STREAM = (Event("run.queued", AskResponse), *RUN_STREAM)
+"""`/v1/ask`'s: the run as queued first, without an id (it is not one of the run's events)."""
+CHAT_STREAM = (Event(None, (Chunk, OpenAIErrorResponse)), Event(None, DONE))
+"""OpenAI's: chunks (or, cut off, the error) and then `[DONE]`, with no `event:` or `id:`."""
+RESPONSE_STREAM = tuple(Event(kind, model) for kind, model in RESPONSE_EVENTS.items())
+"""The Responses API's events, each `event:` its data's `type`."""
+
+STREAMED = tuple(
+    dict.fromkeys(
+        model
+        for stream in (ASK_STREAM, CHAT_STREAM, RESPONSE_STREAM)
+        for event in stream
+        for model in event.models
+    )
+)
+"""The models of the streams' data: their schemas join the document's components
+(`install`), where nothing else puts them (FastAPI sees no stream's models)."""
+
+
+def _components(models: tuple[type[BaseModel], ...]) -> tuple[dict[type[BaseModel], str], Any]:
+    """Each of `models`' reference, and the schemas by name of `models` as they are sent
+    and of the models they hold, written as FastAPI writes the document (no null values)."""
+    refs, top = models_json_schema(
+        [(model, "serialization") for model in models], ref_template=COMPONENTS + "{model}"
+    )
+    by_model = {model: refs[model, "serialization"]["$ref"] for model in models}
+    return by_model, jsonable_encoder(top.get("$defs", {}), exclude_none=True)
+
+
+_REFS, _SCHEMAS = _components(STREAMED)
+
+
+def event_stream(description: str, events: tuple[Event, ...]) -> Responses:
+    """A 200 that is (also) a stream of Server-Sent Events, each of `events`: OpenAPI 3.2's
+    `itemSchema` gives the schema of one event (`event`, `data`, `id`, `retry`, as the SSE
+    parser hands them over), one of `events` as its `event` tells, the schema of its JSON
+    `data` as `contentSchema`. Keep-alive comments are not events."""
     return {
         200: {
             "description": description,
-            "content": {"text/event-stream": {"schema": {"type": "string"}}},
+            "content": {"text/event-stream": {"itemSchema": item_schema(events)}},
         }
     }
 
 
-def run_event_stream(description: str, *, queued: bool = False) -> Responses:
-    """A 200 that is (also) a run's events as Server-Sent Events: each frame's `event:` is
-    the event's type, `data:` the event as JSON and `id:` its stream id (for
-    `Last-Event-ID`); `x-events` gives the schema of each type's data. The last,
-    `run.finished`, carries the run as `GET /v1/runs/{id}` answers it; with `queued`, so
-    does a first `run.queued`, without an id."""
-    response = event_stream(description)
-    media = response[200]["content"]["text/event-stream"]
-    kinds: dict[str, type[BaseModel]] = {"run.queued": AskResponse} if queued else {}
-    kinds |= {
-        kind: AskResponse if kind == "run.finished" else model
-        for kind, model in EVENT_MODELS.items()
+def item_schema(events: tuple[Event, ...]) -> dict[str, Any]:
+    """One Server-Sent Event of a stream of `events`, as OpenAPI 3.2 describes SSE."""
+    sse: dict[str, Any] = {
+        "type": "object",
+        "properties": {
+            "event": {"type": "string"},
+            "data": {"type": "string"},
+            "id": {"type": "string"},
+            "retry": {"type": "integer", "minimum": 0},
+        },
+        "required": ["data"],
     }
-    media["x-events"] = {kind: inline_schema(model) for kind, model in kinds.items()}
-    return response
+    return sse | {"oneOf": [_one(event, events) for event in events]}
+
+
+def _one(event: Event, events: tuple[Event, ...]) -> dict[str, Any]:
+    properties: dict[str, Any] = {}
+    required = ["data"]
+    if event.event is not None:
+        properties["event"] = {"const": event.event}
+        required.insert(0, "event")
+    if isinstance(event.data, str):
+        properties["data"] = {"const": event.data}
+    else:
+        schemas = [_data_schema(model, event.event) for model in _models(event.data)]
+        data: dict[str, Any] = {
+            "type": "string",
+            "contentMediaType": "application/json",
+            "contentSchema": schemas[0] if len(schemas) == 1 else {"anyOf": schemas},
+        }
+        # Told apart from a literal `data:` of the same `event:` (chat's `[DONE]`).
+        literals = [e.data for e in events if e.event == event.event and isinstance(e.data, str)]
+        if literals:
+            data["not"] = {"enum": literals}
+        properties["data"] = data
+    if event.id:
+        properties["id"] = {"type": "string", "pattern": r"^\d+-\d+$"}
+        required.append("id")
+    return {"properties": properties, "required": required}
+
+
+def _data_schema(model: type[BaseModel], event: str | None) -> dict[str, Any]:
+    """`model`'s schema, by reference; where its `type` is one of several, `event`'s."""
+    ref = {"$ref": _REFS[model]}
+    field = model.model_fields.get("type")
+    kinds = get_args(field.annotation) if field is not None else ()
+    if event is None or len(kinds) < 2 or event not in kinds:
+        return ref
+    return {"allOf": [ref, {"properties": {"type": {"const": event}}}]}
+
+
+def run_event_stream(description: str, *, queued: bool = False) -> Responses:
+    """A 200 that is (also) a run's events as Server-Sent Events (`RUN_STREAM`; with
+    `queued`, `ASK_STREAM`): each frame's `event:` is the event's type, `data:` the event
+    as JSON and `id:` its stream id (for `Last-Event-ID`). The last, `run.finished`,
+    carries the run as `GET /v1/runs/{id}` answers it; with `queued`, so does a first
+    `run.queued`, without an id."""
+    return event_stream(description, ASK_STREAM if queued else RUN_STREAM)
+
+
+def install(app: FastAPI) -> None:
+    """Make `app`'s document an OpenAPI 3.2 one (`itemSchema` is 3.2's: 3.1's schema of
+    the document refuses it), with the models of the streams' data among its components."""
+    app.openapi_version = OPENAPI_VERSION
+    generate = app.openapi
+
+    def document() -> dict[str, Any]:
+        spec = generate()
+        schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+        for name, schema in _SCHEMAS.items():
+            if schemas.setdefault(name, schema) != schema:
+                raise ValueError(f"two schemas named {name} in the OpenAPI document")
+        return spec
+
+    app.openapi = document  # type: ignore[method-assign]
 
 
 def inline_schema(model: type[BaseModel]) -> dict[str, Any]:

@@ -226,3 +226,127 @@ class InputItemList(BaseModel):
     first_id: str | None
     last_id: str | None
     has_more: bool = False
+
+
+# --------------------------------------------------------------------------- the stream's events
+# Each event's `data:`, its `type` also its `event:`; `sequence_number` counts from 0 (the
+# stream resumes `starting_after` one). Documented in the OpenAPI document (`openapi.py`).
+
+
+class ResponseStateEvent(BaseModel):
+    """The response as it stands: `response.created` (queued), `response.in_progress` (its
+    run started); the last event, as it ended: `response.completed`, `response.incomplete`
+    or `response.failed` (failed, timed out or cancelled)."""
+
+    type: Literal[
+        "response.created",
+        "response.in_progress",
+        "response.completed",
+        "response.incomplete",
+        "response.failed",
+    ]
+    sequence_number: int
+    response: Response
+
+
+class ResponseOutputItemEvent(BaseModel):
+    """An output item begun (`.added`, empty, `in_progress`) or finished (`.done`): the
+    reasoning item of the search steps, then the answer's message."""
+
+    type: Literal["response.output_item.added", "response.output_item.done"]
+    sequence_number: int
+    output_index: int
+    item: OutputItem
+
+
+class ResponseSummaryPartEvent(BaseModel):
+    """One search step's summary part begun (`.added`, empty) or finished (`.done`)."""
+
+    type: Literal["response.reasoning_summary_part.added", "response.reasoning_summary_part.done"]
+    sequence_number: int
+    item_id: str
+    output_index: int
+    summary_index: int
+    part: SummaryText
+
+
+class ResponseSummaryTextDelta(BaseModel):
+    type: Literal["response.reasoning_summary_text.delta"]
+    sequence_number: int
+    item_id: str
+    output_index: int
+    summary_index: int
+    delta: str
+
+
+class ResponseSummaryTextDone(BaseModel):
+    type: Literal["response.reasoning_summary_text.done"]
+    sequence_number: int
+    item_id: str
+    output_index: int
+    summary_index: int
+    text: str
+
+
+class ResponseContentPartEvent(BaseModel):
+    """The answer's text part begun (`.added`, empty) or finished (`.done`)."""
+
+    type: Literal["response.content_part.added", "response.content_part.done"]
+    sequence_number: int
+    item_id: str
+    output_index: int
+    content_index: int
+    part: OutputText
+
+
+class ResponseTextDelta(BaseModel):
+    type: Literal["response.output_text.delta"]
+    sequence_number: int
+    item_id: str
+    output_index: int
+    content_index: int
+    delta: str
+    logprobs: list[Any]
+
+
+class ResponseTextDone(BaseModel):
+    type: Literal["response.output_text.done"]
+    sequence_number: int
+    item_id: str
+    output_index: int
+    content_index: int
+    text: str
+    logprobs: list[Any]
+
+
+class ResponseErrorEvent(BaseModel):
+    """The last event of a stream cut off (the response goes on: `message` says how to
+    resume) or of one whose run is gone; numbered as the event before it."""
+
+    type: Literal["error"]
+    sequence_number: int
+    code: str
+    message: str
+    param: None
+
+
+RESPONSE_EVENTS: dict[str, type[BaseModel]] = {
+    "response.created": ResponseStateEvent,
+    "response.in_progress": ResponseStateEvent,
+    "response.output_item.added": ResponseOutputItemEvent,
+    "response.reasoning_summary_part.added": ResponseSummaryPartEvent,
+    "response.reasoning_summary_text.delta": ResponseSummaryTextDelta,
+    "response.reasoning_summary_text.done": ResponseSummaryTextDone,
+    "response.reasoning_summary_part.done": ResponseSummaryPartEvent,
+    "response.output_item.done": ResponseOutputItemEvent,
+    "response.content_part.added": ResponseContentPartEvent,
+    "response.output_text.delta": ResponseTextDelta,
+    "response.output_text.done": ResponseTextDone,
+    "response.content_part.done": ResponseContentPartEvent,
+    "response.completed": ResponseStateEvent,
+    "response.incomplete": ResponseStateEvent,
+    "response.failed": ResponseStateEvent,
+    "error": ResponseErrorEvent,
+}
+"""Each event of a response's stream (its `event:` and its data's `type`), in the order a
+stream makes them, and its data's model."""

@@ -29,7 +29,7 @@ from hypereyes_gateway.openai.served import (
     run_options,
     step_texts,
 )
-from hypereyes_gateway.openapi import event_stream, openai_errors
+from hypereyes_gateway.openapi import RESPONSE_STREAM, event_stream, openai_errors
 from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
 from hypereyes_orchestrator.events import RunStarted
@@ -48,7 +48,9 @@ FINAL_EVENTS = {
     response_model=protocol.Response,
     response_model_exclude_none=True,
     responses={
-        **event_stream("With `stream`: the Responses API's events, each numbered."),
+        **event_stream(
+            "With `stream`: the Responses API's events, each numbered.", RESPONSE_STREAM
+        ),
         **openai_errors(400, 401, 404, 409, 410, 413, 429, 503, 504),
     },
 )
@@ -104,7 +106,10 @@ async def create(
     response_model=protocol.Response,
     response_model_exclude_none=True,
     responses={
-        **event_stream("With `stream=true`: its events, after `starting_after` when given."),
+        **event_stream(
+            "With `stream=true`: its events, after `starting_after` when given.",
+            RESPONSE_STREAM,
+        ),
         **openai_errors(400, 401, 404),
     },
 )

@@ -24,7 +24,7 @@ from hypereyes_gateway.openai.served import (
     run_options,
     step_texts,
 )
-from hypereyes_gateway.openapi import event_stream, openai_errors
+from hypereyes_gateway.openapi import CHAT_STREAM, event_stream, openai_errors
 from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
 
@@ -43,7 +43,9 @@ async def models(app: AppParts) -> ModelList:
     "/chat/completions",
     response_model=Completion,
     responses={
-        **event_stream("With `stream`: `chat.completion.chunk` events, then `[DONE]`."),
+        **event_stream(
+            "With `stream`: `chat.completion.chunk` events, then `[DONE]`.", CHAT_STREAM
+        ),
         **openai_errors(400, 401, 404, 413, 429, 502, 503, 504),
     },
 )
