@@ -76,6 +76,9 @@ def test_the_public_listener_serves_a_signed_image_and_404_to_everything_else(
         ("GET", "/readyz"),
         ("POST", link.removeprefix(public)),
         ("DELETE", link.removeprefix(public)),
+        # A trailing slash is not redirected (to a URL built from the request's Host).
+        ("GET", link.removeprefix(public) + "/"),
+        ("GET", "/v1/images/x/"),
     ]:
         response = httpx.request(
             method, f"{public}{path}", json={"entries": [{"text": "x"}]}, headers=SERVICE_AUTH
@@ -84,9 +87,39 @@ def test_the_public_listener_serves_a_signed_image_and_404_to_everything_else(
         assert "signed image links only" in response.json()["error"]["message"]
 
     metrics = httpx.get(f"{url}/metrics").text
-    for outcome, count in (("served", 2), ("invalid", 4), ("not_found", 10)):
+    for outcome, count in (("served", 2), ("invalid", 4), ("not_found", 12)):
         sample = f'hypereyes_search_public_requests_total{{outcome="{outcome}"}} {count:.1f}'
         assert sample in metrics, outcome
+
+
+def _url(proc: Process) -> str:
+    """Where a service started with `--port P` (`tests.procs`) listens."""
+    assert isinstance(proc.popen.args, list)
+    argv = [str(arg) for arg in proc.popen.args]
+    return f"http://127.0.0.1:{argv[argv.index('--port') + 1]}"
+
+
+def test_no_service_redirects_a_trailing_slash_nor_names_the_requests_host() -> None:
+    """FastAPI's redirect_slashes would answer `/v1/runs/` with a redirect to
+    `http://<Host>/v1/runs`: a Host a client chose, reflected. Every app says 404."""
+    with stack() as running:
+        urls = {proc.name: _url(proc) for proc in running.procs}
+        adapter, auth = urls["search-adapter"], running.headers()
+        checks = [
+            (running.gateway, "/v1/runs/", auth),
+            (running.gateway, "/v1/models/", auth),
+            (running.gateway, "/healthz/", {}),
+            (urls["orchestrator"], "/readyz/", {}),
+            (adapter, "/v1/search/", SERVICE_AUTH),
+            (adapter, "/healthz/", SERVICE_AUTH),
+            (PUBLIC_URLS[adapter], "/v1/images/x/", {}),
+            (urls["policy-sim"], "/v1/models/", SERVICE_AUTH),
+        ]
+        for base, path, headers in checks:
+            response = httpx.get(f"{base}{path}", headers={**headers, "Host": "evil.example"})
+            where = (base, path, response.status_code, response.headers)
+            assert response.status_code == 404, where
+            assert "evil.example" not in f"{response.headers} {response.text}", where
 
 
 def test_search_needs_the_service_token_and_accepts_each_of_a_rotation(

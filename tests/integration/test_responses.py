@@ -14,7 +14,9 @@ import openai
 import pytest
 
 from demo.mosaics import HERE, MOSAICS
+from hypereyes_gateway.auth import digest
 from hypereyes_policy_sim import requestlog
+from tests.procs import start_gateway
 from tests.stack import Stack, stack
 from tests.waits import eventually
 
@@ -215,8 +217,42 @@ async def run_images(hx: Stack, client: openai.AsyncOpenAI, response: Any) -> li
     (item,) = (await client.responses.input_items.list(response.id)).data
     assert item.type == "message"
     urls = [part.model_dump()["image_url"] for part in item.content if part.type == "input_image"]
-    async with httpx.AsyncClient(headers=hx.headers()) as http:
+    # Relative to the gateway (no GATEWAY_PUBLIC_BASE_URL here), as a client resolves them.
+    assert all(url.startswith("/v1/runs/") for url in urls), urls
+    async with httpx.AsyncClient(base_url=hx.gateway, headers=hx.headers()) as http:
         return [(await http.get(url)).content for url in urls]
+
+
+async def test_input_items_images_are_under_the_public_base_url_never_the_requests_host(
+    hx: Stack, client: openai.AsyncOpenAI
+) -> None:
+    response = await client.responses.create(model="hypereyes", input=asked())
+    run_id = "run_" + response.id.removeprefix("resp_")
+    path = f"/v1/responses/{response.id}/input_items"
+    image = f"/v1/runs/{run_id}/images/img_0"
+    # Unset: relative, whatever Host the client sent.
+    async with httpx.AsyncClient(base_url=hx.gateway, headers=hx.headers()) as http:
+        items = await http.get(path, headers={"Host": "evil.example"})
+        assert items.status_code == 200 and "evil.example" not in items.text
+        assert items.json()["data"][0]["content"][1]["image_url"] == image
+        fetched = await http.get(image)
+        assert fetched.status_code == 200
+        assert fetched.content == (HERE / MOSAIC.file).read_bytes()
+    # Set: under it. A second gateway on the same Redis, configured so.
+    env = {
+        "REDIS_URL": hx.redis_url,
+        "HYPEREYES_API_KEYS": ",".join(digest(key) for key in hx.keys),
+        "GATEWAY_PUBLIC_BASE_URL": "https://hx.example.com/api/",
+    }
+    proc, url = start_gateway(env)
+    try:
+        async with httpx.AsyncClient(base_url=url, headers=hx.headers()) as http:
+            items = await http.get(path, headers={"Host": "evil.example"})
+    finally:
+        proc.stop()
+    assert items.status_code == 200 and "evil.example" not in items.text
+    (_, part) = items.json()["data"][0]["content"]
+    assert part["image_url"] == f"https://hx.example.com/api{image}"
 
 
 async def test_responses_continuing_one_response_see_its_chain_and_not_each_other(

@@ -56,6 +56,8 @@ def create_app(settings: GatewaySettings) -> FastAPI:
         version=__version__,
         summary="Ask questions about images: a parallel multimodal search agent, served.",
         lifespan=lifespan,
+        # No redirect from a trailing slash: FastAPI's would name the request's Host.
+        redirect_slashes=False,
     )
     app.state.parts = _parts(settings)
     app.add_middleware(RequestMetrics)

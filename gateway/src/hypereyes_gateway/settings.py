@@ -3,7 +3,7 @@
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from hypereyes_orchestrator.settings import RunStoreSettings
 
@@ -100,6 +100,30 @@ class GatewaySettings(RunStoreSettings):
     GATEWAY_SESSION_TTL_S: Annotated[int, Field(ge=60)] = Field(
         3600, description="How long a session (its images and Q&A) is kept after its last use."
     )
+    GATEWAY_PUBLIC_BASE_URL: str | None = Field(
+        None,
+        description="The gateway's address as its clients reach it (`https://hx.example.com`, "
+        "a path prefix allowed): the base of the URLs it answers with (a response's "
+        "`input_items` images). Unset: those URLs are relative (`/v1/runs/…`), to be "
+        "resolved against the address the client called. Never the request's `Host`.",
+    )
+
+    @field_validator("GATEWAY_PUBLIC_BASE_URL")
+    @classmethod
+    def _check_public_base_url(cls, value: str | None) -> str | None:
+        if not value:
+            return None
+        scheme, sep, rest = value.partition("://")
+        if scheme not in ("http", "https") or not sep or not rest or rest[0] in "/?#":
+            raise ValueError("GATEWAY_PUBLIC_BASE_URL is an http(s):// URL with a host")
+        if "?" in rest or "#" in rest:
+            raise ValueError("GATEWAY_PUBLIC_BASE_URL has no query or fragment")
+        return value.rstrip("/")
+
+    def public_url(self, path: str) -> str:
+        """`path` (`/v1/…`) as clients reach it: under GATEWAY_PUBLIC_BASE_URL, else as is."""
+        base = self.GATEWAY_PUBLIC_BASE_URL
+        return f"{base}{path}" if base else path
 
     def allowlist(self) -> list[str]:
         return [entry.strip() for entry in self.GATEWAY_URL_ALLOWLIST.split(",") if entry.strip()]

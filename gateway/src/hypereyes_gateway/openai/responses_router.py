@@ -9,7 +9,7 @@ import contextlib
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Query, Response
 from fastapi.sse import EventSourceResponse
 from pydantic import BaseModel
 from redis.exceptions import RedisError
@@ -156,16 +156,17 @@ async def cancel(
     responses=openai_errors(401, 404),
 )
 async def input_items(
-    response_id: str, request: Request, gateway: GatewayDep, key_id: KeyId
+    response_id: str, app: AppParts, gateway: GatewayDep, key_id: KeyId
 ) -> protocol.InputItemList:
     """What the response was asked: the question as sent, and the run's images (a
-    session's included), as URLs of `/v1/runs/{run_id}/images/…`."""
+    session's included), as URLs of `/v1/runs/{run_id}/images/…`: under
+    GATEWAY_PUBLIC_BASE_URL, else relative to the gateway (never built from the request's
+    Host, which the client chooses)."""
     info = await _info(gateway, key_id, response_id)
-    base = str(request.base_url).rstrip("/")
     images = [
         {
             "type": "input_image",
-            "image_url": f"{base}/v1/runs/{info.id}/images/img_{n}",
+            "image_url": app.settings.public_url(f"/v1/runs/{info.id}/images/img_{n}"),
             "detail": "auto",
         }
         for n in range(len(info.request.images))

@@ -55,6 +55,8 @@ def create_app(settings: OrchestratorSettings) -> FastAPI:
         summary="Runs HyperEyes runs from the hx:{runs} stream; submit them with "
         "hypereyes_orchestrator.client.",
         lifespan=lifespan,
+        # No redirect from a trailing slash: FastAPI's would name the request's Host.
+        redirect_slashes=False,
     )
     install_error_handlers(app)
     mount_metrics(app)

@@ -33,6 +33,8 @@ def create_app(settings: SimSettings) -> FastAPI:
         title="HyperEyes policy simulator",
         version=__version__,
         summary="vLLM's OpenAI API answered by a scripted or heuristic policy: not a model.",
+        # No redirect from a trailing slash: FastAPI's would name the request's Host.
+        redirect_slashes=False,
     )
     tokens = settings.HYPEREYES_SERVICE_TOKEN.get_secret_value()
     app.add_middleware(ServiceAuth, tokens=tokens, service="policy simulator")

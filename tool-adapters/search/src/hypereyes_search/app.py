@@ -131,6 +131,8 @@ def create_app(settings: SearchSettings) -> FastAPI:
         version=__version__,
         summary="Batched text and image search: a global in-flight cap, a Redis cache.",
         lifespan=lifespan,
+        # No redirect from a trailing slash: FastAPI's would name the request's Host.
+        redirect_slashes=False,
     )
     # Not FastAPI's `max_body_size`: its 413 is plain text ("Content Too Large") when
     # Content-Length is over, and says no limit; ours is the JSON error body with it.

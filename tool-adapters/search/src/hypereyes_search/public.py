@@ -24,7 +24,8 @@ GONE = "no such image: the link is invalid or has expired"
 
 def create_public_app(signer: ImageURLSigner, images: ImageStore) -> FastAPI:
     """The public listener's app, over the internal app's signer and image store."""
-    app = FastAPI(docs_url=None, redoc_url=None, openapi_url=None)
+    # No redirect from a trailing slash (`/v1/images/x/`): a 404 like everything else.
+    app = FastAPI(docs_url=None, redoc_url=None, openapi_url=None, redirect_slashes=False)
 
     @app.exception_handler(HTTPException)
     async def _not_here(_: Request, exc: HTTPException) -> JSONResponse:
