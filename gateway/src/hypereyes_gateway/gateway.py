@@ -101,6 +101,7 @@ class Gateway:
             max_pixels=settings.GATEWAY_MAX_KEY_PIXELS,
             run_ttl_s=settings.ORCH_RUN_TTL_S,
             max_stored_bytes=settings.GATEWAY_MAX_KEY_STORED_MB * MB,
+            image_reads_per_min=settings.GATEWAY_IMAGE_READS_PER_MIN,
         )
 
     async def submit(self, key_id: str, ask: Ask) -> Submitted:
@@ -213,10 +214,14 @@ class Gateway:
             return None
 
     async def image(self, key_id: str, run_id: str, image_id: str) -> RunImage:
+        """One of the key's runs' images: counted against its image reads per minute
+        first; a crop cut again in the key's own queue (`Recutter`: fair between keys)."""
+        reads = IMAGE_READS.format(self._settings.GATEWAY_IMAGE_READS_PER_MIN)
+        _admit(await self._limits.image_read(key_id), "image_reads", reads)
         await self.info(key_id, run_id)
         began = time.perf_counter()
         try:
-            found = await self._runs.image(run_id, image_id)
+            found = await self._runs.image(run_id, image_id, tenant=key_id)
         except ImageNotFound as exc:
             raise ApiError(404, str(exc), param="image_id", reason="invalid") from None
         except RunNotFound:  # it expired just now
@@ -384,6 +389,8 @@ def _busy(running: str | None, param: str) -> ApiError:
     )
 
 
+IMAGE_READS = "{} image reads per minute (GATEWAY_IMAGE_READS_PER_MIN)"
+"""What a key's 429 on `/v1/runs/{id}/images/…` is over."""
 _KEY_LIMITS = {
     "runs": ("concurrency", "runs at once"),
     "pixels": ("pixels", "images in flight (decoded pixels of its runs together)"),

@@ -3,6 +3,8 @@
 - Requests per minute: GCRA (the generic cell rate algorithm) on one key per API key,
   `hx:limit:rpm:{key}`, holding the theoretical arrival time; a full minute's budget may
   come as a burst. Redis's clock, so replicas agree.
+- Image reads per minute (`/v1/runs/{id}/images/…`): the same, on `hx:limit:images:{key}`,
+  a budget of their own (a run viewer loads a run's images at once: a minute's worth).
 - Concurrent runs: `hx:limit:runs:{key}`, a sorted set of the key's unfinished runs. A
   run holds its slot until it ends — finished, failed, cancelled, or expired from the
   store — however long it waits in the queue. The scores are when a run's record expires
@@ -28,6 +30,7 @@ from hypereyes.stored import StoredBytes, Taken
 from hypereyes_orchestrator.client import Ended
 
 RPM_KEY = "hx:limit:rpm:"
+IMAGE_READS_KEY = "hx:limit:images:"
 RUNS_KEY = "hx:limit:runs:{{{}}}"
 PIXELS_KEY = "hx:limit:pixels:{{{}}}"
 
@@ -109,10 +112,13 @@ class Limits:
         max_pixels: int,
         run_ttl_s: int,
         max_stored_bytes: int = 0,
+        image_reads_per_min: int = 120,
     ) -> None:
         """`max_pixels`: what a key's runs in flight may decode together; `run_ttl_s`: how
         long the run store keeps a run (`ORCH_RUN_TTL_S`); `max_stored_bytes`: what a key
-        may keep in the store (0: no bound)."""
+        may keep in the store (0: no bound); `image_reads_per_min`: a key's reads of its
+        runs' images."""
+        self._image_reads = image_reads_per_min
         self._redis = redis
         self._stored = StoredBytes(redis)
         self._max_stored = max_stored_bytes
@@ -127,6 +133,12 @@ class Limits:
         """Count one request against the key's per-minute budget."""
         interval_ms = 60_000 / self._rpm
         return _decision(await self._rate(keys=[RPM_KEY + key_id], args=[interval_ms, self._rpm]))
+
+    async def image_read(self, key_id: str) -> Decision:
+        """Count one read of a run's image against the key's per-minute budget of them."""
+        interval_ms = 60_000 / self._image_reads
+        keys = [IMAGE_READS_KEY + key_id]
+        return _decision(await self._rate(keys=keys, args=[interval_ms, self._image_reads]))
 
     async def start_run(
         self,

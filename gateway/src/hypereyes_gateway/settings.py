@@ -75,6 +75,12 @@ class GatewaySettings(RunStoreSettings):
     GATEWAY_RATE_LIMIT_RPM: Positive = Field(
         60, description="Requests per minute per API key (all gateway replicas together)."
     )
+    GATEWAY_IMAGE_READS_PER_MIN: Positive = Field(
+        120,
+        description="Reads of a run's images (`/v1/runs/{id}/images/…`: inputs and crops) "
+        "per minute per API key, a minute's worth at once (a run viewer loads up to about "
+        "50); all gateway replicas together.",
+    )
     GATEWAY_MAX_CONCURRENT_RUNS: Positive = Field(
         8, description="Runs of one API key queued or running at once."
     )

@@ -1,10 +1,11 @@
 """`/v1/runs`: a key's recent runs; a run's state, its events as Server-Sent Events, its
 images, cancelling it."""
 
-from collections.abc import AsyncIterator
-from typing import Annotated
+import asyncio
+from collections.abc import AsyncIterator, Coroutine
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Header, Path, Query, Response
+from fastapi import APIRouter, Header, Path, Query, Request, Response
 from fastapi.sse import EventSourceResponse
 from redis.exceptions import RedisError
 
@@ -14,7 +15,7 @@ from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openapi import errors, run_event_stream
-from hypereyes_orchestrator.client import TooSlow
+from hypereyes_orchestrator.client import RunImage, TooSlow
 from hypereyes_orchestrator.events import EventId, RunFinished
 
 router = APIRouter(prefix="/v1/runs", tags=["runs"])
@@ -73,6 +74,7 @@ async def run(
     },
 )
 async def image(
+    request: Request,
     gateway: GatewayDep,
     key_id: KeyId,
     run_id: str,
@@ -80,9 +82,39 @@ async def image(
 ) -> Response:
     """One of the run's images by its id in the run (`img_0` is the first input; the
     crops follow, as the run's `tool.started` events name them)."""
-    found = await gateway.image(key_id, run_id, image_id)
+    found = await _unless_the_client_leaves(request, gateway.image(key_id, run_id, image_id))
+    if found is None:  # nobody to answer; the status is for the request's metrics
+        return Response(status_code=CLIENT_LEFT)
     headers = {"Cache-Control": IMAGE_CACHE, "X-Content-Type-Options": "nosniff"}
     return Response(found.data, media_type=found.media_type, headers=headers)
+
+
+CLIENT_LEFT = 499
+"""What a request whose client disconnected before its answer is counted as (nginx's)."""
+
+
+async def _unless_the_client_leaves(
+    request: Request, work: Coroutine[Any, Any, RunImage]
+) -> RunImage | None:
+    """`work`, cancelled once the client disconnects (then None): Starlette lets a handler
+    run on after its client left (only a streaming response listens for it), and a crop
+    waiting to be cut would wait on for nobody, then be cut (`Recutter`)."""
+    task = asyncio.ensure_future(work)
+    left = asyncio.ensure_future(_disconnected(request))
+    try:
+        await asyncio.wait((task, left), return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        left.cancel()
+        if not task.done():
+            task.cancel()
+            await asyncio.wait((task,))  # its own clean-up done (it leaves its queue)
+    return None if task.cancelled() else task.result()
+
+
+async def _disconnected(request: Request) -> None:
+    """Once the client has gone (a GET's body is read at once; then only this comes)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
 
 
 @router.get(
