@@ -121,7 +121,7 @@ loadtest: env prometheus $(K6)
 lint: env
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
-	.venv/bin/mypy cli eval gateway services tool-adapters tests demo loadtests
+	.venv/bin/mypy cli eval gateway services tool-adapters tests harness demo loadtests
 
 bench: env
 	PYTHONPATH=. .venv/bin/python tool-adapters/search/bench/bench_search.py

@@ -13,15 +13,15 @@ from pathlib import Path
 
 import httpx
 
-from hypereyes_cli.supervisor import Process, redis_server
-from loadtests.profiles import Profile
-from tests.procs import (
+from harness.procs import (
     start_fake_serpapi,
     start_gateway,
     start_policy_sim,
     start_search_adapter,
     start_worker,
 )
+from hypereyes_cli.supervisor import Process, redis_server
+from loadtests.profiles import Profile
 
 FAKE_SERPAPI_KEY = "test-key"  # what tests/fakes/serpapi.py accepts by default
 

@@ -10,8 +10,8 @@ import pytest
 import redis
 from redis.asyncio import Redis
 
+from harness.procs import Processes, start_fake_serpapi, start_policy_sim, start_search_adapter
 from hypereyes_cli.supervisor import Process, redis_server
-from tests.procs import Processes, start_fake_serpapi, start_policy_sim, start_search_adapter
 
 FAKE_SERPAPI_KEY = "test-key"
 

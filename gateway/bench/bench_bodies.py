@@ -5,7 +5,7 @@ it is parsed, docs/security.md#bodies-that-take-long-to-parse).
 
     PYTHONPATH=. .venv/bin/python gateway/bench/bench_bodies.py [--rounds 5]
 
-Everything runs here as real processes (`tests/stack.py`); the probe is one httpx client,
+Everything runs here as real processes (`harness/stack.py`); the probe is one httpx client,
 one request every 20 ms. Printed, not asserted: p50, p99 and the worst probe, alone and
 under the attack, and their ratio in this run.
 """
@@ -16,16 +16,8 @@ import time
 
 import httpx
 
-from tests.stack import KEYS, stack
-
-ITEM = b'{"role": "user", "content": "x"}'
-HOSTILE = {
-    "/v1/responses": b'{"model": "hypereyes", "input": [' + b",".join([ITEM] * 540_000) + b"]}",
-    "/v1/chat/completions": b'{"model": "hypereyes", "messages": ['
-    + b",".join([ITEM] * 540_000)
-    + b"]}",
-    "/v1/ask": b'{"question": "q", "images": [' + b",".join([b"{}"] * 1_500_000) + b"]}",
-}
+from harness.fairness import HOSTILE
+from harness.stack import KEYS, stack
 
 
 def pct(values: list[float], q: float) -> float:

@@ -1,29 +1,22 @@
 """The fairness measurement of issue 32: the normal key's asks alone, then while another
-key abuses the gateway in every way at once (`tests/fairness.py`: parallel submits past
+key abuses the gateway in every way at once (`harness/fairness.py`: parallel submits past
 its run limit, big uploads past its bytes stored, bodies of many small values, half-open
 connections, crop floods); its p95 beside the abuse against alone, in one run.
 
     PYTHONPATH=. .venv/bin/python gateway/bench/bench_fairness.py [--asks 20]
 
-Real processes (`tests/stack.py`), policy-sim with 100 ms to a first token. Printed, not
+Real processes (`harness/stack.py`), policy-sim with 100 ms to a first token. Printed, not
 asserted.
 """
 
 import argparse
 import asyncio
 
-from tests.fairness import ENV, p95, scenario
-from tests.stack import stack
+from harness.fairness import fairness_stack, p95, scenario
 
 
 def run(asks: int) -> None:
-    with stack(
-        sim_env={"SIM_TTFT_MS": "100"},
-        common_env={"HTTP_HEADER_TIMEOUT_S": "2"},
-        GATEWAY_MAX_CONCURRENT_RUNS=ENV["GATEWAY_MAX_CONCURRENT_RUNS"],
-        GATEWAY_RATE_LIMIT_RPM=ENV["GATEWAY_RATE_LIMIT_RPM"],
-        GATEWAY_MAX_KEY_STORED_MB=ENV["GATEWAY_MAX_KEY_STORED_MB"],
-    ) as hx:
+    with fairness_stack() as hx:
         alone, beside, abuse = asyncio.run(scenario(hx, asks))
     print(
         f"normal key, {asks} asks each: p95 alone {p95(alone):.2f} s, beside the abuse "

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import httpx
 
+from harness.faults import SEARCH_CAP
 from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import FINAL_STATUSES
 from hypereyes_orchestrator.store import RunStore
@@ -24,7 +25,7 @@ from hypereyes_policy_sim import requestlog
 from tests.chaos.checker import Report, check, read_runs, run_ids
 from tests.chaos.driver import Driver, plan_asks
 from tests.chaos.faults import CI, FULL, Injector, Plan, schedule
-from tests.chaos.stack import SEARCH_CAP, ChaosStack, chaos_stack
+from tests.chaos.stack import ChaosStack, chaos_stack
 
 SETTLE_S = 90.0
 """After the last client: how long the runs still going may take to end."""

@@ -12,12 +12,12 @@ import statistics
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
+from harness.faults import SEARCH_CAP
 from hypereyes.redis_client import RedisClient
 from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.store import SUBMIT_INTERRUPTED, RunStore, events_key, run_id_of
 from hypereyes_policy_sim.requestlog import Answered, digest
 from tests.chaos.driver import TAG, Attempt, Client
-from tests.chaos.stack import SEARCH_CAP
 
 
 @dataclass(frozen=True)

@@ -12,14 +12,8 @@ from pathlib import Path
 
 import httpx
 
-from hypereyes.redis_client import RedisClient, create_redis
-from hypereyes.settings import ServiceSettings
-from hypereyes_cli.supervisor import Process, RedisServer, free_port, free_ports
-from hypereyes_gateway.auth import digest
-from hypereyes_orchestrator.store import STREAM
-from tests.balancer import Balancer
-from tests.cluster import ClusterServers
-from tests.procs import (
+from harness.faults import SEARCH_CAP, SERPAPI_FAULTS
+from harness.procs import (
     SERVICE_AUTH,
     start_fake_serpapi,
     start_gateway,
@@ -27,6 +21,13 @@ from tests.procs import (
     start_search_adapter,
     start_worker,
 )
+from hypereyes.redis_client import RedisClient, create_redis
+from hypereyes.settings import ServiceSettings
+from hypereyes_cli.supervisor import Process, RedisServer, free_port, free_ports
+from hypereyes_gateway.auth import digest
+from hypereyes_orchestrator.store import STREAM
+from tests.balancer import Balancer
+from tests.cluster import ClusterServers
 
 API_KEY = "hx-chaos-key"
 FAKE_SERPAPI_KEY = "test-key"  # what tests/fakes/serpapi.py accepts by default
@@ -34,17 +35,6 @@ WORKERS = 3
 ADAPTERS = 2
 GATEWAYS = 2
 VISIBILITY_TIMEOUT_S = 3.0
-SEARCH_CAP = 16
-"""The adapters' global cap on upstream searches in flight, set low (64 in a deployment)
-so that the campaign's load presses on it while adapters die holding its leases."""
-SERPAPI_FAULTS = {
-    "error_rate": 0.2,
-    "fail_statuses": [429, 500, 502, 503],
-    "hang_rate": 0.02,
-    "hang_ms": 3000,  # past the adapter's SERPAPI_TIMEOUT_S: a timeout, then a retry
-    "latency_ms": 200,
-    "jitter_ms": 400,
-}
 POLICY_TIMEOUT_S = 4.0
 """Below the slow answers of a burst (6 s): those time out and are asked again."""
 TTFT_MS = 1500

@@ -12,6 +12,7 @@ import httpx
 import pytest
 import yaml
 
+from harness.procs import ROOT
 from tests.containers.compose import (
     BINARY,
     HEADERS,
@@ -23,7 +24,6 @@ from tests.containers.compose import (
     secrets_env,
 )
 from tests.containers.inside import run_in
-from tests.procs import ROOT
 
 pytestmark = pytest.mark.containers
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.procs import ROOT
-from tests.stack import Stack, stack
+from harness.procs import ROOT
+from harness.stack import Stack, stack
 
 pytestmark = pytest.mark.guidellm
 GUIDELLM = Path(os.environ.get("HYPEREYES_GUIDELLM", ROOT / ".tools/guidellm/bin/guidellm"))

@@ -2,7 +2,8 @@
 
 The search adapter and policy-sim run as ASGI apps in the test's event loop
 (`tests.inproc`); the adapter talks to the session's real Redis. The process-level
-equivalents (`adapter`, `heuristic_sim`, `start_adapter`) are in `tests/conftest.py`."""
+equivalents (`adapter`, `heuristic_sim`, `start_adapter`) are in `tests/conftest.py`.
+`runs` is the orchestrator's client over the Redis of the module's stack (its `hx`)."""
 
 import contextlib
 import itertools
@@ -14,7 +15,10 @@ from typing import Any, Protocol
 import httpx
 import pytest
 import redis
+from redis.asyncio import Redis
 
+from harness.stack import Stack
+from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.engine import Engine
 from hypereyes_orchestrator.policy import PolicyClient
 from hypereyes_orchestrator.settings import OrchestratorSettings
@@ -22,6 +26,14 @@ from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_search.client import SearchClient
 from hypereyes_search.settings import SearchSettings
 from tests import inproc
+
+
+@pytest.fixture
+async def runs(hx: Stack) -> AsyncIterator[OrchestratorClient]:
+    """The runs of the module's stack, read as the gateway reads them."""
+    client = Redis.from_url(hx.redis_url)
+    yield OrchestratorClient(client)
+    await client.aclose()
 
 
 @pytest.fixture

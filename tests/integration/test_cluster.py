@@ -19,6 +19,13 @@ import redis
 
 from demo.mosaics import HERE as DEMO
 from demo.mosaics import MOSAICS
+from harness.procs import (
+    Processes,
+    start_gateway,
+    start_policy_sim,
+    start_search_adapter,
+    start_worker,
+)
 from hypereyes.redis_client import create_redis
 from hypereyes.settings import ServiceSettings
 from hypereyes_cli.supervisor import Process
@@ -26,13 +33,6 @@ from hypereyes_gateway.auth import digest
 from hypereyes_orchestrator.store import STREAM, WORKERS, events_key, run_id_of, run_key
 from hypereyes_search.client import SearchClient, text
 from tests.cluster import redis_cluster
-from tests.procs import (
-    Processes,
-    start_gateway,
-    start_policy_sim,
-    start_search_adapter,
-    start_worker,
-)
 from tests.sse import frames
 
 KEY = "hx-cluster-key"

@@ -17,13 +17,13 @@ import pytest
 import redis
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
+from harness.stack import stack
 from hypereyes.images import content_hash
 from hypereyes_cli.supervisor import Process, free_port, wait_until
 from hypereyes_search.signing import ImageURLSigner
 from tests.cluster import ClusterServers
 from tests.conftest import AdapterFactory
-from tests.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
-from tests.stack import stack
 
 SIGNING_KEY = "security-test-signing-key"
 PASSWORD = "hx-acl-password-for-tests"
@@ -93,7 +93,7 @@ def test_the_public_listener_serves_a_signed_image_and_404_to_everything_else(
 
 
 def _url(proc: Process) -> str:
-    """Where a service started with `--port P` (`tests.procs`) listens."""
+    """Where a service started with `--port P` (`harness.procs`) listens."""
     assert isinstance(proc.popen.args, list)
     argv = [str(arg) for arg in proc.popen.args]
     return f"http://127.0.0.1:{argv[argv.index('--port') + 1]}"

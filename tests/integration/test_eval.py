@@ -15,6 +15,8 @@ import httpx
 import pytest
 
 from demo.bench.build import HERE as DEMO_BENCH
+from harness.procs import ROOT, start_fake_judge, start_fake_serpapi
+from harness.stack import Stack, stack
 from hypereyes.protocol.prompts import judge_prompt
 from hypereyes_cli.main import main
 from hypereyes_eval import records
@@ -24,8 +26,6 @@ from hypereyes_eval.records import Record
 from hypereyes_eval.report import markdown
 from hypereyes_eval.scoring import by_category
 from tests.conftest import FAKE_SERPAPI_KEY
-from tests.procs import ROOT, start_fake_judge, start_fake_serpapi
-from tests.stack import Stack, stack
 
 DEMO_ROWS = [json.loads(line) for line in (DEMO_BENCH / "demo.jsonl").read_text().splitlines()]
 

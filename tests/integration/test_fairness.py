@@ -1,5 +1,5 @@
 """The fairness test of issue 32: one key abuses the gateway in every way at once
-(`tests/fairness.py`) while another asks normally. The normal key's asks all complete;
+(`harness/fairness.py`) while another asks normally. The normal key's asks all complete;
 the abusive key gets 4xx, with `Retry-After` where waiting helps, never a 5xx and never a
 dropped connection; Redis holds no more of it than its budget. The normal key's latency
 beside the abuse against alone is printed here and measured by
@@ -10,23 +10,16 @@ from collections.abc import Iterator
 import pytest
 import redis
 
+from harness.fairness import ABUSIVE, STORED_MB, fairness_stack, p95, scenario
+from harness.stack import Stack
 from hypereyes.stored import BYTES_KEY, TOTAL
-from hypereyes_gateway.auth import digest
-from tests.fairness import ABUSIVE, ENV, p95, scenario
-from tests.stack import Stack, stack
 
 MB = 1_000_000
 
 
 @pytest.fixture(scope="module")
 def hx() -> Iterator[Stack]:
-    with stack(
-        sim_env={"SIM_TTFT_MS": "100"},
-        common_env={"HTTP_HEADER_TIMEOUT_S": "2"},
-        GATEWAY_MAX_CONCURRENT_RUNS=ENV["GATEWAY_MAX_CONCURRENT_RUNS"],
-        GATEWAY_RATE_LIMIT_RPM=ENV["GATEWAY_RATE_LIMIT_RPM"],
-        GATEWAY_MAX_KEY_STORED_MB=ENV["GATEWAY_MAX_KEY_STORED_MB"],
-    ) as running:
+    with fairness_stack() as running:
         yield running
 
 
@@ -42,5 +35,5 @@ async def test_an_abusive_key_gets_4xx_and_the_normal_key_its_answers(hx: Stack)
     assert not [status for status in abuse.statuses if status >= 500], abuse.statuses
     assert abuse.without_retry_after == 0
     with redis.Redis.from_url(hx.redis_url) as client:
-        held = int(client.hget(BYTES_KEY.format(digest(hx.keys[ABUSIVE])[:16]), TOTAL) or 0)
-        assert 0 < held <= ENV["GATEWAY_MAX_KEY_STORED_MB"] * MB
+        held = int(client.hget(BYTES_KEY.format(hx.key_id(ABUSIVE)), TOTAL) or 0)
+        assert 0 < held <= STORED_MB * MB

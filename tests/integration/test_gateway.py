@@ -17,10 +17,10 @@ from PIL import Image
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
+from harness.stack import Stack, stack
 from hypereyes.images import crop_box, crop_source, decode_image
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.store import run_key
-from tests.stack import Stack, stack
 from tests.waits import eventually
 
 MOSAIC = MOSAICS[0]  # two people
@@ -36,13 +36,6 @@ def hx() -> Iterator[Stack]:
 async def http(hx: Stack) -> AsyncIterator[httpx.AsyncClient]:
     async with httpx.AsyncClient(base_url=hx.gateway, headers=hx.headers(), timeout=60) as c:
         yield c
-
-
-@pytest.fixture
-async def runs(hx: Stack) -> AsyncIterator[OrchestratorClient]:
-    redis = Redis.from_url(hx.redis_url)
-    yield OrchestratorClient(redis)
-    await redis.aclose()
 
 
 def jpeg() -> bytes:

@@ -21,9 +21,9 @@ import pytest
 from PIL import Image
 from redis.asyncio import Redis
 
+from harness.stack import Stack, stack
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.store import STREAM, run_key
-from tests.stack import Stack, stack
 from tests.waits import eventually
 
 QUESTION = "Who is in the picture?"

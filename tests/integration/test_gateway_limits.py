@@ -5,16 +5,15 @@ The slow policy (1.5 s a turn) also lets a client cancel a run while it runs."""
 import asyncio
 import base64
 import json
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import httpx
 import pytest
-from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
+from harness.stack import Stack, stack
 from hypereyes_orchestrator.client import OrchestratorClient
-from tests.stack import Stack, stack
 from tests.waits import eventually
 
 
@@ -28,13 +27,6 @@ def hx() -> Iterator[Stack]:
         GATEWAY_RATE_LIMIT_RPM=3,
     ) as running:
         yield running
-
-
-@pytest.fixture
-async def runs(hx: Stack) -> AsyncIterator[OrchestratorClient]:
-    redis = Redis.from_url(hx.redis_url)
-    yield OrchestratorClient(redis)
-    await redis.aclose()
 
 
 async def test_limits_answer_429_with_retry_after_and_queue_nothing(

@@ -19,11 +19,11 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
+from harness.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, Processes, start_gateway
 from hypereyes.connection_limits import RESERVED_FDS, ConnectionLimits
 from hypereyes_cli.supervisor import free_port, wait_until
 from hypereyes_gateway.auth import digest
 from tests.conftest import AdapterFactory
-from tests.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, Processes, start_gateway
 
 KEY = "hx-listener-limits-key"
 TIMEOUT_S = 1.0
@@ -131,12 +131,12 @@ def test_a_connection_that_sends_nothing_half_a_head_or_half_a_body_is_closed_in
 
 @pytest.fixture
 def many_descriptors() -> Iterator[None]:
-    """This process may open a flood's worth of sockets."""
+    """This process may open a flood's worth of sockets: its soft limit raised to that, and
+    its hard limit where lower (the suite runs as root, as CI does)."""
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    wanted = 4096 if hard == resource.RLIM_INFINITY else min(hard, 4096)
-    if wanted < 2 * FLOOD:
-        pytest.skip(f"this process may open {hard} descriptors, the flood needs {2 * FLOOD}")
-    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, wanted), hard))
+    wanted = 2 * FLOOD
+    higher = hard if hard == resource.RLIM_INFINITY else max(hard, wanted)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, wanted), higher))
     yield
     resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
 
@@ -252,19 +252,21 @@ def _low_descriptors(soft: int, hard: int) -> None:
     resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
 
 
+CHECKED_CAP = 100
+
+
 def test_caps_the_descriptor_limit_cannot_hold_stop_the_start() -> None:
     """Lower than the caps need: the soft limit is raised to what they need (the metrics
     say the process's); the hard limit too, and the service refuses to start."""
-    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    needed = ConnectionLimits("main", 4096, 10, 30).descriptors + RESERVED_FDS
-    if hard != resource.RLIM_INFINITY and hard < needed:
-        pytest.skip(f"the hard limit here ({hard}) is below the defaults' {needed}")
+    # A cap small enough that what it needs fits under any host's hard limit.
+    env = {**os.environ, "HTTP_MAX_CONNECTIONS": str(CHECKED_CAP)}
+    needed = ConnectionLimits("main", CHECKED_CAP, 10, 30).descriptors + RESERVED_FDS
     port = free_port()
     argv = [sys.executable, "-m", "hypereyes_policy_sim", "--port", str(port)]
     refused = subprocess.run(
         argv,
         cwd=ROOT,
-        env=os.environ,
+        env=env,
         preexec_fn=lambda: _low_descriptors(256, 256),
         capture_output=True,
         text=True,
@@ -278,8 +280,8 @@ def test_caps_the_descriptor_limit_cannot_hold_stop_the_start() -> None:
     raised = subprocess.Popen(
         argv,
         cwd=ROOT,
-        env=os.environ,
-        preexec_fn=lambda: _low_descriptors(256, hard),  # noqa: PLW1509 (no threads here)
+        env=env,
+        preexec_fn=lambda: _low_descriptors(256, needed),  # noqa: PLW1509 (no threads here)
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

@@ -10,17 +10,17 @@ from pathlib import Path
 import httpx
 import redis.asyncio as aioredis
 
-from hypereyes_cli.supervisor import RedisServer
-from hypereyes_gateway.auth import digest
-from hypereyes_orchestrator.store import RunStore
-from tests.chaos.checker import run_ids
-from tests.procs import (
+from harness.procs import (
     Processes,
     start_gateway,
     start_policy_sim,
     start_search_adapter,
     start_worker,
 )
+from hypereyes_cli.supervisor import RedisServer
+from hypereyes_gateway.auth import digest
+from hypereyes_orchestrator.store import RunStore
+from tests.chaos.checker import run_ids
 from tests.sse import frames
 from tests.waits import eventually
 

@@ -14,12 +14,12 @@ import pytest
 from PIL import Image
 
 from demo.mosaics import grid
+from harness.procs import SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
 from hypereyes.protocol import observations as obs
 from hypereyes.protocol.actions import parse_turn
 from hypereyes_cli.supervisor import Process
 from hypereyes_policy_sim import requestlog
 from hypereyes_search.settings import DEMO_CORPUS_DIR
-from tests.procs import SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
 
 MODEL = "hypereyes-policy-sim"
 STOPS = ["</tool_call>", "</answer>"]

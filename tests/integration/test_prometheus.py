@@ -19,10 +19,10 @@ import yaml
 from prometheus_client.metrics import MetricWrapperBase
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import ROOT
+from harness.stack import stack
 from hypereyes_cli.supervisor import Process
 from loadtests.prometheus import prometheus as local_prometheus
-from tests.procs import ROOT
-from tests.stack import stack
 from tests.waits import eventually
 
 PROMETHEUS = ROOT / "deploy" / "prometheus"

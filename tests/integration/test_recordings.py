@@ -7,19 +7,18 @@ import asyncio
 import base64
 import sys
 from asyncio.subprocess import PIPE
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import Iterator
 
 import httpx
 import pytest
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import ROOT
+from harness.stack import Stack, stack
 from hypereyes.stored import BYTES_KEY
-from hypereyes_gateway.auth import digest
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.events import ToolFinished
-from tests.procs import ROOT
-from tests.stack import Stack, stack
 
 MOSAIC = MOSAICS[0]
 MISSED = "replay mode: this search is not in the cache"
@@ -29,13 +28,6 @@ MISSED = "replay mode: this search is not in the cache"
 def hx() -> Iterator[Stack]:
     with stack() as running:
         yield running
-
-
-@pytest.fixture
-async def runs(hx: Stack) -> AsyncIterator[OrchestratorClient]:
-    redis = Redis.from_url(hx.redis_url)
-    yield OrchestratorClient(redis)
-    await redis.aclose()
 
 
 async def searched(
@@ -77,7 +69,7 @@ async def test_a_namespace_is_its_keys_own_listed_counted_and_forgotten(
         assert listed[0]["searches"] >= 1 and listed[0]["bytes"] > 0
         redis = Redis.from_url(hx.redis_url)
         try:
-            ledger = BYTES_KEY.format(digest(hx.keys[0])[:16])
+            ledger = BYTES_KEY.format(hx.key_id(0))
             assert int(await redis.hget(ledger, "rec:bench") or 0) == listed[0]["bytes"]
             # Forgotten by the CLI, as an evaluator would.
             env = {"HYPEREYES_API_KEY": hx.keys[0], "PATH": "/usr/bin:/bin"}

@@ -14,10 +14,10 @@ import openai
 import pytest
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import start_gateway
+from harness.stack import Stack, stack
 from hypereyes_gateway.auth import digest
 from hypereyes_policy_sim import requestlog
-from tests.procs import start_gateway
-from tests.stack import Stack, stack
 from tests.waits import eventually
 
 MOSAIC = MOSAICS[0]  # two people: two regions, then two queries, then the answer

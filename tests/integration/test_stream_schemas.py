@@ -17,6 +17,7 @@ from jsonschema import Draft202012Validator  # type: ignore[import-untyped]  # n
 from redis.exceptions import ConnectionError as RedisConnectionError
 
 from demo.mosaics import HERE, MOSAICS
+from harness.stack import Stack, stack
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openai import responses_router
 from hypereyes_gateway.openai import router as chat_router
@@ -25,7 +26,6 @@ from hypereyes_gateway.routes import runs
 from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
 from hypereyes_orchestrator.events import RunEvent
-from tests.stack import Stack, stack
 from tests.waits import eventually
 
 MOSAIC = MOSAICS[0]  # two people: two regions, then two queries, then the answer

@@ -12,6 +12,7 @@ from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanE
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import SERVICE_AUTH, start_policy_sim, start_search_adapter
 from hypereyes.telemetry import setup_tracing
 from hypereyes_orchestrator.app import create_app as worker_app
 from hypereyes_orchestrator.client import OrchestratorClient
@@ -19,7 +20,6 @@ from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_search.app import create_app
 from hypereyes_search.settings import SearchSettings
 from tests.conftest import FAKE_SERPAPI_KEY
-from tests.procs import SERVICE_AUTH, start_policy_sim, start_search_adapter
 
 EXPORTER = InMemorySpanExporter()
 

@@ -5,20 +5,18 @@ worker runs one run at a time, so every run admitted stays queued or running: it
 its slot and its bytes for the whole test."""
 
 import asyncio
-import io
 import time
 from collections.abc import Iterator
+from contextlib import AbstractAsyncContextManager
 
 import httpx
-import numpy as np
 import pytest
-from PIL import Image
 from redis import Redis
 
+from harness.fairness import HOSTILE, noise_png
+from harness.stack import Stack, stack
 from hypereyes.stored import BYTES_KEY, TOTAL
-from hypereyes_gateway.auth import digest
 from hypereyes_gateway.limits import RUNS_KEY
-from tests.stack import Stack, stack
 
 MAX_RUNS = 8
 STORED_MB = 15
@@ -34,14 +32,6 @@ def hx() -> Iterator[Stack]:
         GATEWAY_MAX_KEY_STORED_MB=STORED_MB,
     ) as running:
         yield running
-
-
-def noise_png(side: int, seed: int) -> bytes:
-    """An image that doesn't compress: a PNG of about 3 bytes a pixel."""
-    pixels = np.random.default_rng(seed).integers(0, 256, (side, side, 3), dtype=np.uint8)
-    out = io.BytesIO()
-    Image.fromarray(pixels).save(out, format="PNG", compress_level=1)
-    return out.getvalue()
 
 
 async def test_parallel_submits_take_exactly_the_keys_run_slots(hx: Stack) -> None:
@@ -61,7 +51,7 @@ async def test_parallel_submits_take_exactly_the_keys_run_slots(hx: Stack) -> No
         other = await http.post("/v1/responses", json=body, headers=hx.headers(2))
         assert other.status_code == 200
     with Redis.from_url(hx.redis_url) as redis:
-        assert redis.zcard(RUNS_KEY.format(key_id(hx, 0))) == MAX_RUNS
+        assert redis.zcard(RUNS_KEY.format(hx.key_id(0))) == MAX_RUNS
 
 
 async def test_a_keys_bytes_stored_are_bounded_and_refused_with_when_they_free(
@@ -72,65 +62,39 @@ async def test_a_keys_bytes_stored_are_bounded_and_refused_with_when_they_free(
     refusal counted is left behind, and another key stores as much."""
     images = [noise_png(1400, seed) for seed in range(3)]
     files = [("image", (f"noise-{n}.png", data, "image/png")) for n, data in enumerate(images)]
-    form = {"question": "What is in these pictures?"}
+    form = {"question": "What is in these pictures?", "options": '{"stream": true}'}
     async with httpx.AsyncClient(base_url=hx.gateway, timeout=120) as http:
 
-        async def ask(key: int, count: int) -> httpx.Response:
-            return await http.post(
-                "/v1/ask",
-                data={**form, "options": '{"stream": true}'},
-                files=files[:count],
-                headers=hx.headers(key),
+        def ask(key: int, count: int) -> AbstractAsyncContextManager[httpx.Response]:
+            """Streamed: a run admitted holds its slot and bytes while its stream is open."""
+            return http.stream(
+                "POST", "/v1/ask", data=form, files=files[:count], headers=hx.headers(key)
             )
 
-        async with http.stream(
-            "POST",
-            "/v1/ask",
-            data={**form, "options": '{"stream": true}'},
-            files=files[:2],
-            headers=hx.headers(1),
-        ) as first:
+        async def refused(key: int, count: int) -> httpx.Response:
+            async with ask(key, count) as reply:
+                await reply.aread()
+                return reply
+
+        async with ask(1, 2) as first:
             assert first.status_code == 200
-            full = await ask(1, 2)
+            full = await refused(1, 2)
             assert full.status_code == 429, full.text
             message = full.json()["error"]["message"]
             assert "this key stores 11.8 MB of its limit of 15 MB" in message, message
             assert "expires in 24 h" in message, message
             assert 86_400 < int(full.headers["retry-after"]) <= 86_400 + 900  # + deadline
-            whole = await ask(1, 3)
+            whole = await refused(1, 3)
             assert whole.status_code == 413, whole.text
             assert "more than this key may store in all (15 MB" in whole.json()["error"]["message"]
             with Redis.from_url(hx.redis_url) as redis:
-                held = redis.hget(BYTES_KEY.format(key_id(hx, 1)), TOTAL)
+                held = redis.hget(BYTES_KEY.format(hx.key_id(1)), TOTAL)
                 assert held is not None and 11_700_000 < int(held) < 12_000_000
                 # The refusals freed the slots they took.
-                assert redis.zcard(RUNS_KEY.format(key_id(hx, 1))) == 1
+                assert redis.zcard(RUNS_KEY.format(hx.key_id(1))) == 1
             # Another key's budget is its own.
-            async with http.stream(
-                "POST",
-                "/v1/ask",
-                data={**form, "options": '{"stream": true}'},
-                files=files[:2],
-                headers=hx.headers(2),
-            ) as other:
+            async with ask(2, 2) as other:
                 assert other.status_code == 200
-
-
-def key_id(hx: Stack, key: int) -> str:
-    return digest(hx.keys[key])[:16]
-
-
-HOSTILE = {
-    # 17 MB: 540,000 input items (23 s of parsing on one gateway process before).
-    "/v1/responses": b'{"model": "hypereyes", "input": ['
-    + b",".join([b'{"role": "user", "content": "x"}'] * 540_000)
-    + b"]}",
-    "/v1/chat/completions": b'{"model": "hypereyes", "messages": ['
-    + b",".join([b'{"role": "user", "content": "x"}'] * 540_000)
-    + b"]}",
-    # 1.5 M empty image objects (6.9 s before).
-    "/v1/ask": b'{"question": "q", "images": [' + b",".join([b"{}"] * 1_500_000) + b"]}",
-}
 
 
 async def test_huge_json_bodies_are_refused_unparsed_and_the_process_answers_meanwhile(

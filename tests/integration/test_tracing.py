@@ -13,10 +13,10 @@ import pytest
 from opentelemetry.proto.collector.trace.v1.trace_service_pb2 import ExportTraceServiceRequest
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import SERVICE_TOKEN, start_fake_serpapi
+from harness.stack import Stack, stack
 from hypereyes_cli.supervisor import free_port, wait_until
 from tests.conftest import FAKE_SERPAPI_KEY
-from tests.procs import SERVICE_TOKEN, start_fake_serpapi
-from tests.stack import Stack, stack
 
 TRACE_ID = "4bf92f3577b34da6a3ce929d0e0e4736"
 

@@ -16,9 +16,9 @@ import pytest
 from playwright.sync_api import Browser, ConsoleMessage, Page, expect, sync_playwright
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import ROOT
+from harness.stack import Stack, stack
 from tests.balancer import Balancer
-from tests.procs import ROOT
-from tests.stack import Stack, stack
 
 
 def _call(name: str, **arguments: Any) -> str:

@@ -20,6 +20,7 @@ import redis
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import Processes, start_policy_sim, start_worker
 from hypereyes.images import content_hash
 from hypereyes.imagestore import ImageStore
 from hypereyes_cli.supervisor import Process, RedisServer
@@ -45,7 +46,6 @@ from hypereyes_orchestrator.store import (
     run_key,
 )
 from tests.balancer import Balancer
-from tests.procs import Processes, start_policy_sim, start_worker
 from tests.waits import eventually
 
 MOSAIC = MOSAICS[0]  # two people: two regions

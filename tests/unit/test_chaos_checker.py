@@ -3,6 +3,7 @@ one. And its fault schedule: the same seed draws the same schedule."""
 
 import random
 
+from harness.faults import SEARCH_CAP
 from hypereyes_orchestrator.api import (
     Latency,
     RunInfo,
@@ -18,7 +19,6 @@ from hypereyes_policy_sim.requestlog import Answered, digest
 from tests.chaos.checker import StoredRun, check
 from tests.chaos.driver import Ask, Attempt, Client, tag
 from tests.chaos.faults import CI, FULL, KINDS, schedule
-from tests.chaos.stack import SEARCH_CAP
 
 LOOK = '<reason>look</reason><tool_call>{"name": "image_search"}</tool_call>'
 READ = '<reason>read</reason><tool_call>{"name": "text_search"}</tool_call>'

@@ -22,6 +22,7 @@ from hypereyes_search.settings import SearchSettings
 
 ROOT = Path(__file__).parents[2]
 README = ROOT / "README.md"
+LAYOUT = ROOT / "docs" / "layout.md"
 DOCS = ROOT / "docs"
 PAGES = sorted(DOCS.glob("*.md"))
 SERVICES: list[tuple[type[ServiceSettings], ModuleType, str]] = [
@@ -161,10 +162,10 @@ PACKAGES = {
 
 
 def _layout() -> dict[str, set[str]]:
-    """The README layout table: per package, the modules its rows name."""
+    """The layout table (docs/layout.md): per package, the modules its rows name."""
     named: dict[str, set[str]] = {}
     package = None
-    for line in README.read_text().splitlines():
+    for line in LAYOUT.read_text().splitlines():
         cells = [c.strip() for c in line.strip("|").split("|")]
         if len(cells) != 3:
             continue
@@ -180,7 +181,7 @@ def _layout() -> dict[str, set[str]]:
 
 
 @pytest.mark.parametrize("package", sorted(PACKAGES))
-def test_the_readme_layout_names_every_module(package: str) -> None:
+def test_the_layout_names_every_module(package: str) -> None:
     src = PACKAGES[package]
     modules = {
         p.relative_to(src).with_suffix("").as_posix()

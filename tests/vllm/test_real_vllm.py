@@ -18,6 +18,8 @@ import httpx
 import pytest
 
 from demo.mosaics import HERE, MOSAICS
+from harness.procs import SERVICE_AUTH, SERVICE_TOKEN, start_search_adapter
+from harness.stack import stack
 from hypereyes.protocol.observations import PROFILES
 from hypereyes_cli.supervisor import Process, free_port, wait_until
 from hypereyes_orchestrator.api import RunOptions, RunResult
@@ -26,8 +28,6 @@ from hypereyes_orchestrator.policy import PolicyClient
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_search.client import SearchClient
 from tests.policy_media import images_sent, spent
-from tests.procs import SERVICE_AUTH, SERVICE_TOKEN, start_search_adapter
-from tests.stack import stack
 
 # The first test pays for the session fixture — verifying the environment, building the
 # checkpoint and vLLM's start (its own deadline: 240 s) — all within pytest's timeout.

@@ -22,6 +22,7 @@ from hypereyes_gateway.request_metrics import RequestMetrics
 from hypereyes_gateway.routes import ask, health, recordings, runs, viewer
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.client import OrchestratorClient
+from hypereyes_search.client import Recordings
 
 log = logging.getLogger("hypereyes_gateway")
 
@@ -37,7 +38,7 @@ def _parts(settings: GatewaySettings) -> Parts:
     )
     runs = OrchestratorClient(redis, ttl_s=settings.ORCH_RUN_TTL_S)
     gateway = Gateway(settings, redis, runs, Inputs(settings, fetcher))
-    return Parts(settings, redis, keys, fetcher, gateway, runs)
+    return Parts(settings, redis, keys, fetcher, gateway, runs, Recordings(redis))
 
 
 @asynccontextmanager

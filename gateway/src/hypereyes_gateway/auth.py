@@ -21,6 +21,15 @@ def digest(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
 
 
+def key_id(key: str) -> str:
+    """The id of a key: what owns its runs, sessions, budgets and recordings."""
+    return _id_of(digest(key))
+
+
+def _id_of(key_digest: str) -> str:
+    return key_digest[:16]
+
+
 class KeyRing:
     def __init__(self, digests: set[str]) -> None:
         if not digests:
@@ -58,4 +67,4 @@ class KeyRing:
         for known in self._digests:  # every digest is compared: no early exit to time
             if hmac.compare_digest(candidate, known):
                 found = known
-        return found[:16] if found else None
+        return _id_of(found) if found else None

@@ -16,6 +16,7 @@ from hypereyes_gateway.fetch import ImageFetcher
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.client import OrchestratorClient
+from hypereyes_search.client import Recordings
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,7 @@ class Parts:
     fetcher: ImageFetcher
     gateway: Gateway
     runs: OrchestratorClient
+    recordings: Recordings
     started: int = field(default_factory=lambda: int(time.time()))
     """When the app was built: the `created` of the model it serves."""
 

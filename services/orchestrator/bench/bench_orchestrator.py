@@ -47,18 +47,18 @@ import httpx
 from PIL import Image, ImageDraw
 from redis.asyncio import BlockingConnectionPool, Redis
 
-from hypereyes.images import encode_jpeg
-from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
-from hypereyes_gateway.auth import digest
-from hypereyes_orchestrator.api import RunResult
-from hypereyes_orchestrator.client import OrchestratorClient
-from tests.procs import (
+from harness.procs import (
     start_fake_serpapi,
     start_gateway,
     start_policy_sim,
     start_search_adapter,
     start_worker,
 )
+from hypereyes.images import encode_jpeg
+from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
+from hypereyes_gateway.auth import digest
+from hypereyes_orchestrator.api import RunResult
+from hypereyes_orchestrator.client import OrchestratorClient
 
 LEFT = [[0, 0, 0.5, 0.5], [0.5, 0, 1, 0.5], [0, 0.5, 0.5, 1], [0.5, 0.5, 1, 1]]
 RIGHT = [[0.1, 0.1, 0.6, 0.6], [0.4, 0.1, 0.9, 0.6], [0.1, 0.4, 0.6, 0.9], [0.4, 0.4, 0.9, 0.9]]

@@ -23,11 +23,11 @@ from pathlib import Path
 import httpx
 from PIL import Image
 
+from harness.faults import SEARCH_CAP, SERPAPI_FAULTS
+from harness.procs import start_fake_serpapi, start_search_adapter
 from hypereyes_cli.supervisor import Process, RedisServer, free_port
 from hypereyes_search.api import Entry
 from hypereyes_search.client import SearchClient, SearchClientError, image_bytes, text
-from tests.chaos.stack import SEARCH_CAP, SERPAPI_FAULTS
-from tests.procs import start_fake_serpapi, start_search_adapter
 
 
 def png(number: int) -> bytes:

@@ -9,7 +9,7 @@ from pydantic import BaseModel
 from hypereyes_gateway.deps import AppParts, KeyId
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.openapi import errors
-from hypereyes_search.client import Recording, Recordings
+from hypereyes_search.client import Recording
 
 router = APIRouter(prefix="/v1/recordings", tags=["recordings"])
 Namespace = Annotated[str, Path(pattern=r"^[A-Za-z0-9._-]{1,64}$", examples=["eval-demo"])]
@@ -36,7 +36,7 @@ class RecordingList(BaseModel):
 @router.get("", responses=errors(401))
 async def recordings(app: AppParts, key_id: KeyId) -> RecordingList:
     """The namespaces this key recorded (`options.search_cache.mode: record`)."""
-    found = await Recordings(app.redis).list(key_id)
+    found = await app.recordings.list(key_id)
     return RecordingList(recordings=[RecordingInfo.of(r) for r in found])
 
 
@@ -44,7 +44,7 @@ async def recordings(app: AppParts, key_id: KeyId) -> RecordingList:
 async def forget(app: AppParts, key_id: KeyId, namespace: Namespace) -> RecordingInfo:
     """Delete a recorded namespace of this key: its results, and their bytes from the
     key's budget; a later replay of it misses."""
-    gone = await Recordings(app.redis).forget(key_id, namespace)
+    gone = await app.recordings.forget(key_id, namespace)
     if gone is None:
         raise ApiError(404, f"this key has no recorded namespace {namespace!r}", param="namespace")
     return RecordingInfo.of(gone)

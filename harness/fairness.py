@@ -6,10 +6,12 @@ stored, bodies of many small values, half-open connections, floods of crop reads
 
 import asyncio
 import base64
+import contextlib
 import io
 import socket
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import httpx
@@ -17,19 +19,38 @@ import numpy as np
 from PIL import Image
 
 from demo.mosaics import HERE, MOSAICS
-from tests.stack import Stack
+from harness.stack import Stack, stack
 
 NORMAL, ABUSIVE = 1, 0
-"""The keys of `tests.stack` each plays."""
-ENV: dict[str, int] = {
-    "GATEWAY_MAX_CONCURRENT_RUNS": 4,
-    "GATEWAY_RATE_LIMIT_RPM": 100_000,
-    "GATEWAY_MAX_KEY_STORED_MB": 40,
-}
-"""The gateway's limits in the scenario (its rate high, so the other budgets are tried)."""
+"""The keys of `harness.stack` each plays."""
+STORED_MB = 40
+"""The abusive key's budget of bytes stored in the scenario."""
 HALF_OPEN = 200
 ITEM = b'{"role": "user", "content": "x"}'
-HUGE = b'{"model": "hypereyes", "input": [' + b",".join([ITEM] * 540_000) + b"]}"
+HOSTILE = {
+    # 17 MB: 540,000 input items (23 s of parsing on one gateway process before).
+    "/v1/responses": b'{"model": "hypereyes", "input": [' + b",".join([ITEM] * 540_000) + b"]}",
+    "/v1/chat/completions": b'{"model": "hypereyes", "messages": ['
+    + b",".join([ITEM] * 540_000)
+    + b"]}",
+    # 1.5 M empty image objects (6.9 s before).
+    "/v1/ask": b'{"question": "q", "images": [' + b",".join([b"{}"] * 1_500_000) + b"]}",
+}
+"""The review's bodies of many small values, by the path each was sent to."""
+
+
+@contextlib.contextmanager
+def fairness_stack() -> Iterator[Stack]:
+    """The stack of the scenario: a policy quick enough that runs end, a key's rate high
+    so that its other budgets are what is tried, half-open connections closed in 2 s."""
+    with stack(
+        sim_env={"SIM_TTFT_MS": "100"},
+        common_env={"HTTP_HEADER_TIMEOUT_S": "2"},
+        GATEWAY_MAX_CONCURRENT_RUNS=4,
+        GATEWAY_RATE_LIMIT_RPM=100_000,
+        GATEWAY_MAX_KEY_STORED_MB=STORED_MB,
+    ) as running:
+        yield running
 
 
 @dataclass
@@ -47,6 +68,7 @@ class Abuse:
 
 
 def noise_png(side: int, seed: int) -> bytes:
+    """An image that doesn't compress: a PNG of about 3 bytes a pixel."""
     pixels = np.random.default_rng(seed).integers(0, 256, (side, side, 3), dtype=np.uint8)
     out = io.BytesIO()
     Image.fromarray(pixels).save(out, format="PNG", compress_level=1)
@@ -116,7 +138,8 @@ async def abuse(hx: Stack, started: asyncio.Event, until: asyncio.Event) -> Abus
 
         async def bodies() -> list[httpx.Response]:
             json = {**headers, "Content-Type": "application/json"}
-            return [await http.post("/v1/responses", content=HUGE, headers=json)]
+            body = HOSTILE["/v1/responses"]
+            return [await http.post("/v1/responses", content=body, headers=json)]
 
         async def crop_flood() -> list[httpx.Response]:
             return list(

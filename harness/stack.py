@@ -9,15 +9,15 @@ import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from hypereyes_cli.supervisor import Process, free_port, redis_server
-from hypereyes_gateway.auth import digest
-from tests.procs import (
+from harness.procs import (
     ROOT,
     start_gateway,
     start_policy_sim,
     start_search_adapter,
     start_worker,
 )
+from hypereyes_cli.supervisor import Process, free_port, redis_server
+from hypereyes_gateway.auth import digest, key_id
 
 KEYS = ("hx-test-key-one", "hx-test-key-two", "hx-test-key-three")
 
@@ -34,6 +34,10 @@ class Stack:
 
     def headers(self, key: int = 0) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.keys[key]}"}
+
+    def key_id(self, key: int = 0) -> str:
+        """The id the gateway knows the key by (in its Redis keys)."""
+        return key_id(self.keys[key])
 
 
 class _Images(http.server.SimpleHTTPRequestHandler):
