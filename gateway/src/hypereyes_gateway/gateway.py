@@ -218,10 +218,10 @@ class Gateway:
         first; a crop cut again in the key's own queue (`Recutter`: fair between keys)."""
         reads = IMAGE_READS.format(self._settings.GATEWAY_IMAGE_READS_PER_MIN)
         _admit(await self._limits.image_read(key_id), "image_reads", reads)
-        await self.info(key_id, run_id)
+        run = await self.info(key_id, run_id)
         began = time.perf_counter()
         try:
-            found = await self._runs.image(run_id, image_id, tenant=key_id)
+            found = await self._runs.image(run, image_id, tenant=key_id)
         except ImageNotFound as exc:
             raise ApiError(404, str(exc), param="image_id", reason="invalid") from None
         except RunNotFound:  # it expired just now

@@ -108,13 +108,14 @@ class OrchestratorClient:
             raise RunNotFound(run_id)
         return info.result
 
-    async def image(self, run_id: str, image_id: str, *, tenant: str = "") -> RunImage:
-        """One of the run's images (`img_N`): an input as stored, or a crop as a PNG, cut
+    async def image(self, run: RunInfo, image_id: str, *, tenant: str = "") -> RunImage:
+        """One of the run's images (`img_N`; `run` as `get` read it): an input as stored,
+        or a crop as a PNG, cut
         again from its box (a few at a time, shared fairly between `tenant`s, an opaque
         name: the gateway's API key; the newest kept). Raises RunNotFound, ImageNotFound
         (with why), or ImagesBusy (retry). Cancelled while it waits, it leaves the queue."""
         return await run_image(
-            self._store, self._images, self._recutter, run_id, image_id, tenant=tenant
+            self._store, self._images, self._recutter, run, image_id, tenant=tenant
         )
 
     async def cancel(self, run_id: str) -> RunInfo:

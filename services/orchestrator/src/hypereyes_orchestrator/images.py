@@ -20,6 +20,7 @@ from prometheus_client import Counter, Gauge
 
 from hypereyes.images import ImageError, crop_box, crop_source, decode_image, encode_png
 from hypereyes.imagestore import ImageStore
+from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.events import ToolStarted
 from hypereyes_orchestrator.store import RunStore
 
@@ -236,18 +237,19 @@ async def run_image(
     store: RunStore,
     images: ImageStore,
     recutter: Recutter,
-    run_id: str,
+    run: RunInfo,
     image_id: str,
     *,
     tenant: str = "",
 ) -> RunImage:
-    """`image_id` of the run: raises RunNotFound for no such run, ImageNotFound for no such
-    image, ImagesBusy when too many crops are being cut again; a crop waits for its turn in
-    `tenant`'s queue (`Recutter`)."""
+    """`image_id` of the run (as its caller read it): raises RunNotFound for a run gone
+    since, ImageNotFound for no such image, ImagesBusy when too many crops are being cut
+    again; a crop waits for its turn in `tenant`'s queue (`Recutter`)."""
+    run_id = run.id
     match = IMAGE_ID.match(image_id)
     if match is None:
         raise ImageNotFound(f"{image_id!r} is not an image id such as img_0")
-    inputs = (await store.info(run_id)).request.images
+    inputs = run.request.images
     number = int(match[1])
     if number < len(inputs):
         data = await _input(images, inputs[number], image_id)
