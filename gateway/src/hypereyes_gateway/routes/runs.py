@@ -9,6 +9,7 @@ from fastapi import APIRouter, Header, Path, Query, Request, Response
 from fastapi.sse import EventSourceResponse
 from redis.exceptions import RedisError
 
+from hypereyes.errors import CLIENT_CLOSED
 from hypereyes_gateway import metrics, sse
 from hypereyes_gateway.api import AskResponse, RunList, RunListItem
 from hypereyes_gateway.deps import GatewayDep, KeyId
@@ -84,13 +85,9 @@ async def image(
     crops follow, as the run's `tool.started` events name them)."""
     found = await _unless_the_client_leaves(request, gateway.image(key_id, run_id, image_id))
     if found is None:  # nobody to answer; the status is for the request's metrics
-        return Response(status_code=CLIENT_LEFT)
+        return Response(status_code=CLIENT_CLOSED)
     headers = {"Cache-Control": IMAGE_CACHE, "X-Content-Type-Options": "nosniff"}
     return Response(found.data, media_type=found.media_type, headers=headers)
-
-
-CLIENT_LEFT = 499
-"""What a request whose client disconnected before its answer is counted as (nginx's)."""
 
 
 async def _unless_the_client_leaves(
