@@ -8,11 +8,17 @@ import asyncio
 import base64
 import contextlib
 import io
+import multiprocessing
+import os
+import queue
 import socket
 import time
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from multiprocessing.context import SpawnProcess
+from multiprocessing.queues import Queue
+from multiprocessing.synchronize import Event
 
 import httpx
 import numpy as np
@@ -60,6 +66,13 @@ class Abuse:
     """429s and 503s that did not say when to come back."""
     errors: Counter[str] = field(default_factory=Counter)
     """Requests that got no answer at all, by exception."""
+    began: float = 0.0
+    ended: float = 0.0
+    """When the abuse began and ended (`time.monotonic()`)."""
+
+    def per_s(self) -> float:
+        """Answers a second."""
+        return sum(self.statuses.values()) / max(self.ended - self.began, 1e-9)
 
     def saw(self, reply: httpx.Response) -> None:
         self.statuses[reply.status_code] += 1
@@ -106,7 +119,7 @@ async def crops_of_a_run(hx: Stack, http: httpx.AsyncClient) -> list[str]:
 
 async def abuse(hx: Stack, started: asyncio.Event, until: asyncio.Event) -> Abuse:
     """Every abuse at once, over and over, from `started` until `until` is set."""
-    seen = Abuse()
+    seen = Abuse(began=time.monotonic())
     headers = hx.headers(ABUSIVE)
     big = [("image", (f"noise-{n}.png", noise_png(1400, n), "image/png")) for n in range(2)]
     host, port = hx.gateway.removeprefix("http://").rsplit(":", 1)
@@ -151,6 +164,7 @@ async def abuse(hx: Stack, started: asyncio.Event, until: asyncio.Event) -> Abus
         try:
             await asyncio.gather(*map(forever, (submits, uploads, bodies, crop_flood)))
         finally:
+            seen.ended = time.monotonic()
             for sock in sockets:
                 sock.close()
     return seen
@@ -171,18 +185,76 @@ def p95(values: list[float]) -> float:
     return ordered[min(len(ordered) - 1, round(0.95 * (len(ordered) - 1)))]
 
 
-async def scenario(hx: Stack, asks: int) -> tuple[list[float], list[float], Abuse]:
-    """The normal key's asks alone, then beside the abuse; what the abusive key got."""
+ABUSER_NICE = 19
+"""The abusive client's CPU priority by default: the lowest, as if it ran on a machine of
+its own. On a 2-core machine its client work (most of a core) otherwise comes out of the
+services' share, which says more about the machine than about the gateway."""
+
+
+async def scenario(
+    hx: Stack, asks: int, abuser_nice: int = ABUSER_NICE
+) -> tuple[list[float], list[float], Abuse]:
+    """The normal key's asks alone, then beside the abuse; what the abusive key got. The
+    abuse runs in a process of its own (at `abuser_nice`): in the normal client's event loop
+    its thousands of requests would delay the normal asks' own reads."""
     alone = await normal_asks(hx, asks)
-    started, until = asyncio.Event(), asyncio.Event()
-    abusing = asyncio.create_task(abuse(hx, started, until))
-    began = asyncio.create_task(started.wait())
-    await asyncio.wait([abusing, began], return_when=asyncio.FIRST_COMPLETED)
-    if abusing.done():  # it failed before it began: say why
-        began.cancel()
-        await abusing
+    spawn = multiprocessing.get_context("spawn")
+    started, until, out = spawn.Event(), spawn.Event(), spawn.Queue()
+    abuser = spawn.Process(
+        target=_abuser, args=(replace(hx, procs=[]), abuser_nice, started, until, out)
+    )
+    abuser.start()
     try:
+        await asyncio.to_thread(_until_started, abuser, started, out)
         beside = await normal_asks(hx, asks)
     finally:
         until.set()
-    return alone, beside, await abusing
+    try:
+        seen = await asyncio.to_thread(_abuse_seen, out)
+    finally:
+        abuser.join(10)
+        abuser.kill()
+    return alone, beside, seen
+
+
+def _abuser(hx: Stack, nice: int, started: Event, until: Event, out: "Queue[Abuse | str]") -> None:
+    """The abusive client's process: the abuse from when it is set up until `until`."""
+    os.nice(nice)
+
+    async def main() -> Abuse:
+        began, ending = asyncio.Event(), asyncio.Event()
+        abusing = asyncio.create_task(abuse(hx, began, ending))
+        ready = asyncio.create_task(began.wait())
+        await asyncio.wait([abusing, ready], return_when=asyncio.FIRST_COMPLETED)
+        if abusing.done():  # it failed before it began: say why
+            ready.cancel()
+            return await abusing
+        started.set()
+        await asyncio.to_thread(until.wait)
+        ending.set()
+        return await abusing
+
+    try:
+        out.put(asyncio.run(main()))
+    except Exception as exc:  # the parent raises it: a failed set-up is the scenario's
+        out.put(f"the abusive client failed: {exc!r}")
+
+
+def _until_started(abuser: SpawnProcess, started: Event, out: "Queue[Abuse | str]") -> None:
+    deadline = time.monotonic() + 120
+    while not started.wait(0.2):
+        if not abuser.is_alive():
+            _abuse_seen(out, timeout_s=5)  # raises what it said before it ended
+            raise RuntimeError("the abusive client ended before it began")
+        if time.monotonic() > deadline:
+            raise RuntimeError("the abusive client did not begin in 120 s")
+
+
+def _abuse_seen(out: "Queue[Abuse | str]", timeout_s: float = 60) -> Abuse:
+    try:
+        seen = out.get(timeout=timeout_s)
+    except queue.Empty:
+        raise RuntimeError("the abusive client ended without a word") from None
+    if isinstance(seen, str):
+        raise RuntimeError(seen)
+    return seen

@@ -38,14 +38,16 @@ def parts_of(app: Starlette) -> Parts:
     return found
 
 
-def _parts(request: Request) -> Parts:
+async def _parts(request: Request) -> Parts:
     return parts_of(request.app)
 
 
+# Dependencies are `async def`: FastAPI runs a plain `def` one in a worker thread, three
+# thread hops a request for what takes microseconds.
 AppParts = Annotated[Parts, Depends(_parts)]
 
 
-def gateway(app: AppParts) -> Gateway:
+async def gateway(app: AppParts) -> Gateway:
     return app.gateway
 
 
@@ -56,7 +58,7 @@ GatewayDep = Annotated[Gateway, Depends(gateway)]
 bearer = HTTPBearer(auto_error=False, description="An API key: `Authorization: Bearer <key>`.")
 
 
-def api_key(
+async def api_key(
     app: AppParts, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 ) -> str:
     """The id of the caller's key; a 401 when there is no valid one."""
