@@ -4,15 +4,17 @@ Every process started here, and every client made in the same process, shares on
 service token: `SERVICE_TOKEN`, set in this process's environment at import (unless one
 is there already) and inherited by the children, as a deployment sets it on each pod."""
 
+import concurrent.futures
 import os
 import secrets
 import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import httpx
 
 from hypereyes.service_token import bearer, outgoing
-from hypereyes_cli.supervisor import Process, free_port, free_ports
+from hypereyes_cli.supervisor import Process, free_port, free_ports, stop_all
 
 ROOT = Path(__file__).resolve().parent.parent
 SERVICE_TOKEN = os.environ.setdefault("HYPEREYES_SERVICE_TOKEN", secrets.token_urlsafe(32))
@@ -111,6 +113,23 @@ def start_gateway(
     return start_service("gateway", "hypereyes_gateway", "/healthz", env, port, log_dir)
 
 
+def start_all(
+    starts: Sequence[Callable[[], tuple[Process, str]]],
+) -> list[tuple[Process, str]]:
+    """Each `start_…` (bound to its arguments) at once, in threads: the processes and
+    their URLs once all are healthy. If one fails, those that started are stopped and its
+    error raised."""
+    with concurrent.futures.ThreadPoolExecutor(len(starts)) as pool:
+        futures = [pool.submit(start) for start in starts]
+        concurrent.futures.wait(futures)
+    started = [future.result() for future in futures if future.exception() is None]
+    for future in futures:
+        if (failed := future.exception()) is not None:
+            stop_all([proc for proc, _ in started])
+            raise failed
+    return started
+
+
 class Processes:
     """Processes started for one test or module, stopped together at its end."""
 
@@ -123,8 +142,7 @@ class Processes:
         return started
 
     def stop_all(self) -> None:
-        for proc in reversed(self._procs):
-            proc.stop()
+        stop_all(self._procs)
 
     def print_logs(self, tail_chars: int = 4000) -> None:
         for proc in self._procs:

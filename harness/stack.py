@@ -11,12 +11,13 @@ from dataclasses import dataclass, field
 
 from harness.procs import (
     ROOT,
+    start_all,
     start_gateway,
     start_policy_sim,
     start_search_adapter,
     start_worker,
 )
-from hypereyes_cli.supervisor import Process, free_port, redis_server
+from hypereyes_cli.supervisor import Process, free_port, free_ports, redis_server, stop_all
 from hypereyes_gateway.auth import digest, key_id
 
 KEYS = ("hx-test-key-one", "hx-test-key-two", "hx-test-key-three")
@@ -89,47 +90,54 @@ def stack(
     `redis` (the URL of one the test started: with a password, over TLS), no private Redis."""
     common = common_env or {}
     with _redis(redis) as redis_url, image_server() as images_port:
-        procs: list[Process] = []
+        # Every port picked first, so that each service is told where the others are and
+        # all start at once: a stack is up in the time of its slowest service, not the sum.
+        adapter_port, public_port, sim_port, worker_port, gateway_port = free_ports(5)
+        adapter_url = f"http://127.0.0.1:{adapter_port}"
+        if policy_url is None:
+            policy_url = f"http://127.0.0.1:{sim_port}/v1"
+            sim_env = {**common, **(sim_env or {})}
+        else:
+            sim_env = None
+        adapter = {
+            "REDIS_URL": redis_url,
+            "SEARCH_PUBLIC_PORT": str(public_port),
+            **common,
+            **(adapter_env or {}),
+        }
+        worker = {
+            "REDIS_URL": redis_url,
+            "POLICY_URL": policy_url,
+            "SEARCH_URL": adapter_url,
+            "ORCH_HEARTBEAT_S": "0.2",
+            **common,
+            **(worker_env or {}),
+        }
+        gateway = {
+            "REDIS_URL": redis_url,
+            "HYPEREYES_API_KEYS": ",".join(digest(k) for k in KEYS),
+            "GATEWAY_URL_ALLOWLIST": "localhost",
+            **common,
+            **{k: str(v) for k, v in gateway_env.items()},
+        }
+        starts = [
+            functools.partial(start_search_adapter, adapter, adapter_port),
+            functools.partial(start_worker, worker, worker_port),
+            functools.partial(start_gateway, gateway, gateway_port),
+        ]
+        if sim_env is not None:
+            starts.insert(1, functools.partial(start_policy_sim, sim_env, sim_port))
+        procs = start_all(starts)
         try:
-            adapter, adapter_url = start_search_adapter(
-                {"REDIS_URL": redis_url, **common, **(adapter_env or {})}
-            )
-            procs.append(adapter)
-            if policy_url is None:
-                sim, sim_url = start_policy_sim({**common, **(sim_env or {})})
-                procs.append(sim)
-                policy_url = f"{sim_url}/v1"
-            worker, _ = start_worker(
-                {
-                    "REDIS_URL": redis_url,
-                    "POLICY_URL": policy_url,
-                    "SEARCH_URL": adapter_url,
-                    "ORCH_HEARTBEAT_S": "0.2",
-                    **common,
-                    **(worker_env or {}),
-                }
-            )
-            procs.append(worker)
-            gateway, gateway_url = start_gateway(
-                {
-                    "REDIS_URL": redis_url,
-                    "HYPEREYES_API_KEYS": ",".join(digest(k) for k in KEYS),
-                    "GATEWAY_URL_ALLOWLIST": "localhost",
-                    **common,
-                    **{k: str(v) for k, v in gateway_env.items()},
-                }
-            )
-            procs.append(gateway)
             yield Stack(
                 redis_url,
-                gateway_url,
+                procs[-1][1],
                 f"http://localhost:{images_port}",
                 images_port,
-                procs=procs,
+                procs=[proc for proc, _ in procs],
             )
         finally:
-            for proc in reversed(procs):
-                proc.stop()
+            stop_all([proc for proc, _ in procs])
 
 
 @contextlib.contextmanager

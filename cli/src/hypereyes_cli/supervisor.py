@@ -8,7 +8,7 @@ import socket
 import subprocess
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import httpx
@@ -132,10 +132,15 @@ class Process:
             os.killpg(self.popen.pid, signal.SIGKILL)
         self.popen.wait()
 
-    def stop(self, timeout_s: float = 10.0) -> None:
+    def terminate(self) -> None:
+        """SIGTERM: asked to shut down as it would be by an orchestrator, not waited for."""
         if self.alive():
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.popen.pid, signal.SIGTERM)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self.alive():
+            self.terminate()
             try:
                 self.popen.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
@@ -155,6 +160,14 @@ class Process:
             wait_until(healthy, timeout_s=timeout_s, what=f"{self.name} at {url}", interval_s=0.05)
         except TimeoutError as exc:  # alive but not healthy: its log says why
             raise TimeoutError(f"{exc}; the end of its log:\n{self.log()[-3000:]}") from None
+
+
+def stop_all(procs: Sequence[Process], timeout_s: float = 10.0) -> None:
+    """Every process stopped at once: each asked, then each waited for (`Process.stop`)."""
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.stop(timeout_s)
 
 
 def redis_reachable(url: str) -> bool:
