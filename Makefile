@@ -15,7 +15,7 @@ SCRIPT ?= ask
 PROFILE ?= h100
 LOADTEST_ARGS ?=
 
-.PHONY: up test test-slow test-vllm test-guidellm test-containers guidellm coverage lint bench env prometheus chromium k6 compose loadtest chaos
+.PHONY: up check test test-slow test-vllm test-guidellm test-containers guidellm coverage lint bench env prometheus chromium k6 compose loadtest chaos
 
 $(UV):
 	$(PYTHON) -m venv .tools
@@ -55,6 +55,11 @@ compose: $(COMPOSE)
 up: env
 	.venv/bin/hypereyes up
 
+# The quick tier: the linters and every test that starts no process (none of
+# tests/conftest.py's PROCESS_FIXTURES, no `procs` mark); what it leaves out, make test runs.
+check: lint
+	.venv/bin/python -m pytest -m "not procs and not slow and not vllm and not guidellm and not containers" \
+	  --durations=10 $(PYTEST_ARGS)
 test: lint prometheus chromium $(K6)
 	.venv/bin/python -m pytest --durations=25 $(PYTEST_ARGS)
 
@@ -131,6 +136,7 @@ lint: env
 	.venv/bin/mypy $(PY_DIRS)
 
 bench: env
+	.venv/bin/python cli/bench/bench_imports.py
 	PYTHONPATH=. .venv/bin/python tool-adapters/search/bench/bench_search.py
 	PYTHONPATH=. .venv/bin/python services/orchestrator/bench/bench_orchestrator.py
 	PYTHONPATH=. .venv/bin/python services/orchestrator/bench/bench_follow.py 1000 5000 10000

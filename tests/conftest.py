@@ -1,9 +1,12 @@
-"""Fixtures shared by every tier: a real Redis server for the session, real processes.
+"""Fixtures shared by every tier: a real Redis server for the session, real processes;
+and the `procs` mark, which `make check` leaves out.
 
 In-process services (ASGI apps in the test's event loop) and the engine factory are in
 `tests/integration/conftest.py`."""
 
+import subprocess
 from collections.abc import AsyncIterator, Callable, Generator, Iterator
+from typing import Any
 
 import httpx
 import pytest
@@ -14,6 +17,72 @@ from harness.procs import Processes, start_fake_serpapi, start_policy_sim, start
 from hypereyes_cli.supervisor import Process, redis_server
 
 FAKE_SERPAPI_KEY = "test-key"
+PROCESS_FIXTURES = frozenset(
+    {
+        # here
+        "redis_url",
+        "processes",
+        "adapter",
+        "heuristic_sim",
+        "fake_serpapi_session",
+        # a module's own stack, by convention
+        "hx",
+        "slow_hx",
+        # test_cluster, test_deployment_security, test_eval, test_fetch, test_loadtests
+        "nodes",
+        "acl_redis",
+        "local",
+        "judge",
+        "upstream",
+        "cert",
+        "loaded",
+    }
+)
+"""The fixtures that start processes (a Redis, our services, the fakes, openssl). A test
+that uses one, itself or through another fixture, is marked `procs`; one that starts a
+process in its body says so with `pytest.mark.procs`. `make check` fails a test that
+starts one unmarked, and says so."""
+
+
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects by marks
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if PROCESS_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.procs)
+
+
+_LEFT_OUT: list[pytest.Item] = []
+
+
+def pytest_deselected(items: list[pytest.Item]) -> None:
+    _LEFT_OUT.extend(items)
+
+
+def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
+    """In `make check`, one line: what it left out, for `make test`."""
+    if "not procs" not in (config.option.markexpr or ""):
+        return
+    procs = sum(1 for item in _LEFT_OUT if item.get_closest_marker("procs"))
+    terminalreporter.write_line(
+        f"make check left out {procs} tests that start processes and "
+        f"{len(_LEFT_OUT) - procs} of the slow, vLLM, GuideLLM and container tiers: "
+        "make test runs the first, make test-slow and the rest the others"
+    )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """With `-m "not procs"` (`make check`), a test that starts a process anyway fails
+    and says how to mark it, rather than quietly making the quick tier slow."""
+    if "not procs" not in (config.option.markexpr or ""):
+        return
+
+    def refuse(self: subprocess.Popen[Any], args: Any, *rest: Any, **kwargs: Any) -> None:
+        raise RuntimeError(
+            f"`make check` starts no process, and this test started {args!r}: mark it "
+            "`pytest.mark.procs`, or take the process from a fixture in PROCESS_FIXTURES"
+        )
+
+    setattr(subprocess.Popen, "_execute_child", refuse)  # noqa: B010 (a private method)
 
 
 @pytest.fixture(scope="session")

@@ -17,6 +17,8 @@ import pytest
 from hypereyes_cli.supervisor import free_port, port_is_free, wait_until
 from hypereyes_cli.up import _examples
 
+pytestmark = pytest.mark.procs  # the CLI as a process, and the stacks it starts
+
 HYPEREYES = [sys.executable, "-m", "hypereyes_cli"]
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -99,6 +99,7 @@ def _url(proc: Process) -> str:
     return f"http://127.0.0.1:{argv[argv.index('--port') + 1]}"
 
 
+@pytest.mark.procs
 def test_no_service_redirects_a_trailing_slash_nor_names_the_requests_host() -> None:
     """FastAPI's redirect_slashes would answer `/v1/runs/` with a redirect to
     `http://<Host>/v1/runs`: a Host a client chose, reflected. Every app says 404."""
@@ -151,6 +152,7 @@ def test_search_needs_the_service_token_and_accepts_each_of_a_rotation(
     assert new not in metrics and SERVICE_TOKEN not in metrics
 
 
+@pytest.mark.procs
 def test_policy_sim_needs_the_service_token_as_vllm_needs_its_api_key() -> None:
     proc, url = start_policy_sim({})
     try:
@@ -164,6 +166,7 @@ def test_policy_sim_needs_the_service_token_as_vllm_needs_its_api_key() -> None:
 
 
 @pytest.mark.parametrize("module", ["hypereyes_search", "hypereyes_policy_sim"])
+@pytest.mark.procs
 def test_a_service_with_an_internal_api_refuses_to_start_without_a_token(module: str) -> None:
     env = {"HYPEREYES_SERVICE_TOKEN": "", "REDIS_URL": "redis://127.0.0.1:1/0"}
     done = _run_briefly(module, env)
@@ -172,6 +175,7 @@ def test_a_service_with_an_internal_api_refuses_to_start_without_a_token(module:
     assert "Traceback" not in done.stderr
 
 
+@pytest.mark.procs
 def test_a_short_token_is_refused_without_being_echoed() -> None:
     done = _run_briefly("hypereyes_search", {"HYPEREYES_SERVICE_TOKEN": "short-secret"})
     assert done.returncode != 0 and "service token 1 is not usable" in done.stderr
@@ -300,6 +304,7 @@ def test_refused_redis_credentials_stop_a_service_at_start(acl_redis: AclRedis) 
         assert "not-the-password" not in done.stderr and "Traceback" not in done.stderr
 
 
+@pytest.mark.procs
 def test_the_stack_runs_on_a_redis_cluster_with_the_acl_user(tmp_path: Path) -> None:
     """The same ACL user on every node of a cluster: the cluster client finds the nodes
     (`CLUSTER SLOTS`/`SHARDS`, in the rule) and signs in to each, pub/sub's node too."""

@@ -237,6 +237,7 @@ def test_a_replayed_evaluation_makes_no_upstream_call_and_repeats_itself(
     assert upstream_calls(fake) == 0
 
 
+@pytest.mark.procs
 def test_429s_are_waited_out_and_recording_can_be_refused(tmp_path: Path) -> None:
     with stack(
         sim_env={"SIM_TTFT_MS": "150"},

@@ -25,6 +25,8 @@ from hypereyes_cli.supervisor import free_port, wait_until
 from hypereyes_gateway.auth import digest
 from tests.conftest import AdapterFactory
 
+pytestmark = pytest.mark.procs  # the services as processes
+
 KEY = "hx-listener-limits-key"
 TIMEOUT_S = 1.0
 SLACK_S = 3.0

@@ -21,6 +21,8 @@ from hypereyes_cli.supervisor import Process
 from hypereyes_policy_sim import requestlog
 from hypereyes_search.settings import DEMO_CORPUS_DIR
 
+pytestmark = pytest.mark.procs  # policy-sim as a process
+
 MODEL = "hypereyes-policy-sim"
 STOPS = ["</tool_call>", "</answer>"]
 EXTRA = {"include_stop_str_in_output": True}

@@ -115,6 +115,7 @@ def targets(job: dict[str, Any]) -> set[str]:
 # promtool
 
 
+@pytest.mark.procs
 def test_promtool_accepts_the_config_and_the_rules() -> None:
     checked = promtool("check", "config", CONFIG)
     assert checked.returncode == 0, checked.stdout + checked.stderr
@@ -123,6 +124,7 @@ def test_promtool_accepts_the_config_and_the_rules() -> None:
     assert checked.returncode == 0, checked.stdout + checked.stderr
 
 
+@pytest.mark.procs
 def test_the_rules_unit_tests_pass() -> None:
     assert RULE_TESTS, "no promtool unit tests in deploy/prometheus/tests"
     tested = promtool("test", "rules", *RULE_TESTS)
@@ -216,6 +218,7 @@ async def ask(http: httpx.AsyncClient, image: bytes) -> dict[str, Any]:
 
 
 @pytest.mark.timeout(90)
+@pytest.mark.procs
 async def test_prometheus_records_rounds_invocations_and_tokens_per_run() -> None:
     tool("prometheus")
     with stack() as hx:

@@ -4,6 +4,8 @@ import pytest
 
 from hypereyes_cli import supervisor
 
+pytestmark = pytest.mark.procs  # a Redis server
+
 
 def test_without_a_system_redis_the_embedded_valkey_server_is_used(
     monkeypatch: pytest.MonkeyPatch,

@@ -191,6 +191,7 @@ def clean_environment(monkeypatch: pytest.MonkeyPatch) -> None:
             monkeypatch.delenv(name)
 
 
+@pytest.mark.procs
 def test_every_manifest_is_in_the_kustomization_but_the_secret_example() -> None:
     kustomization = _kustomization()
     assert kustomization["apiVersion"] == "kustomize.config.k8s.io/v1beta1"

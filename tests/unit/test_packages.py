@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.procs  # `uv export`, for what each package installs
+
 ROOT = Path(__file__).parents[2]
 WORKSPACE = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["uv"]["workspace"]
 SEARCH_SERVER = {"bm25s", "pystemmer", "imagehash", "numpy"}

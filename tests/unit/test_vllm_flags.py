@@ -11,6 +11,8 @@ import pytest
 from hypereyes.images import DEFAULT_MAX_VISUAL_TOKENS, QWEN3_VL_PIXELS_PER_TOKEN_SIDE
 from hypereyes_orchestrator.api import RunOptions
 
+pytestmark = pytest.mark.procs  # deploy/vllm/serve.sh, run against a stand-in vllm
+
 SERVE = Path(__file__).parents[2] / "deploy/vllm/serve.sh"
 
 

@@ -5,7 +5,6 @@ Every function here is deterministic: the same input bytes give the same output 
 """
 
 import ctypes
-import ctypes.util
 import hashlib
 import io
 import math
@@ -37,13 +36,14 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def _libc() -> ctypes.CDLL | None:
-    """glibc, for `malloc_trim`; None elsewhere (musl, macOS): nothing to trim there."""
-    name = ctypes.util.find_library("c")
+    """glibc, for `malloc_trim`; None elsewhere (musl, macOS): nothing to trim there. The
+    process's own symbols, which hold libc's: `ctypes.util.find_library` would run
+    `ldconfig -p` (a process) at every import."""
     try:
-        libc = ctypes.CDLL(name) if name else None
+        libc = ctypes.CDLL(None)
     except OSError:
         return None
-    return libc if libc is not None and hasattr(libc, "malloc_trim") else None
+    return libc if hasattr(libc, "malloc_trim") else None
 
 
 _LIBC = _libc()
