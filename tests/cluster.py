@@ -125,5 +125,12 @@ def redis_cluster(primaries: int = 3) -> Iterator[list[str]]:
 
 
 def _formed(client: redis.Redis, primaries: int) -> bool:
+    """Whether the node knows every node and who serves every slot: with
+    `cluster-require-full-coverage no` its state is "ok" before it has heard of the others'
+    slots (a command for one of them then fails "Hash slot not served")."""
     info = client.cluster("INFO")
-    return info["cluster_state"] == "ok" and int(info["cluster_known_nodes"]) == primaries
+    return (
+        info["cluster_state"] == "ok"
+        and int(info["cluster_known_nodes"]) == primaries
+        and int(info["cluster_slots_assigned"]) == SLOTS
+    )
