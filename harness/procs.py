@@ -113,6 +113,13 @@ def start_gateway(
     return start_service("gateway", "hypereyes_gateway", "/healthz", env, port, log_dir)
 
 
+TEARDOWN_GRACE_S = 2.0
+"""How long a test's processes may take to stop at its end before SIGKILL. What they would
+finish (a worker's drain of its running runs, 30 s by default; policy-sim's slow answers
+still in flight) matters to no one once the test is done: a test of shutdown stops its
+processes itself."""
+
+
 def start_all(
     starts: Sequence[Callable[[], tuple[Process, str]]],
 ) -> list[tuple[Process, str]]:
@@ -142,7 +149,7 @@ class Processes:
         return started
 
     def stop_all(self) -> None:
-        stop_all(self._procs)
+        stop_all(self._procs, TEARDOWN_GRACE_S)
 
     def print_logs(self, tail_chars: int = 4000) -> None:
         for proc in self._procs:

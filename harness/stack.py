@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from harness.procs import (
     ROOT,
+    TEARDOWN_GRACE_S,
     start_all,
     start_gateway,
     start_policy_sim,
@@ -137,7 +138,7 @@ def stack(
                 procs=[proc for proc, _ in procs],
             )
         finally:
-            stop_all([proc for proc, _ in procs])
+            stop_all([proc for proc, _ in procs], TEARDOWN_GRACE_S)
 
 
 @contextlib.contextmanager

@@ -163,11 +163,13 @@ class Process:
 
 
 def stop_all(procs: Sequence[Process], timeout_s: float = 10.0) -> None:
-    """Every process stopped at once: each asked, then each waited for (`Process.stop`)."""
+    """Every process stopped at once: each asked, then each waited for (`Process.stop`),
+    all within `timeout_s`."""
     for proc in procs:
         proc.terminate()
+    deadline = time.monotonic() + timeout_s
     for proc in procs:
-        proc.stop(timeout_s)
+        proc.stop(max(0.0, deadline - time.monotonic()))
 
 
 def redis_reachable(url: str) -> bool:
