@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from hypereyes_search.backends.local import CorpusError, LocalBackend
+from hypereyes_search.backends.base import CorpusError
+from hypereyes_search.backends.local import LocalBackend
 from hypereyes_search.settings import DEMO_CORPUS_DIR
 
 

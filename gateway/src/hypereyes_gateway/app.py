@@ -22,7 +22,7 @@ from hypereyes_gateway.request_metrics import RequestMetrics
 from hypereyes_gateway.routes import ask, health, recordings, runs, viewer
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.client import OrchestratorClient
-from hypereyes_search.client import Recordings
+from hypereyes_search.recordings import Recordings
 
 log = logging.getLogger("hypereyes_gateway")
 

@@ -16,7 +16,7 @@ from hypereyes_gateway.fetch import ImageFetcher
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.client import OrchestratorClient
-from hypereyes_search.client import Recordings
+from hypereyes_search.recordings import Recordings
 
 
 @dataclass(frozen=True)

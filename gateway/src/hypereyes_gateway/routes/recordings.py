@@ -9,7 +9,7 @@ from pydantic import BaseModel
 from hypereyes_gateway.deps import AppParts, KeyId
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.openapi import errors
-from hypereyes_search.client import Recording
+from hypereyes_search.recordings import Recording
 
 router = APIRouter(prefix="/v1/recordings", tags=["recordings"])
 Namespace = Annotated[str, Path(pattern=r"^[A-Za-z0-9._-]{1,64}$", examples=["eval-demo"])]

@@ -6,7 +6,7 @@ from fastapi import FastAPI
 from hypereyes.service_token import ServiceTokenMissing
 from hypereyes.serving import Listener, Service
 from hypereyes_search.app import create_app
-from hypereyes_search.backends.local import CorpusError
+from hypereyes_search.backends.base import CorpusError
 from hypereyes_search.settings import SearchSettings
 
 

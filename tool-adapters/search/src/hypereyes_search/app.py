@@ -23,7 +23,6 @@ from hypereyes.telemetry import mount_metrics
 from hypereyes_search import __version__, metrics
 from hypereyes_search.api import SearchRequest, SearchResponse
 from hypereyes_search.backends import Backend
-from hypereyes_search.backends.local import LocalBackend
 from hypereyes_search.backends.serpapi import SerpApiBackend
 from hypereyes_search.cache import SearchCache
 from hypereyes_search.limiter import InflightLimiter
@@ -86,6 +85,10 @@ def _build(settings: SearchSettings) -> _State:
     if settings.backend == "serpapi":
         backend = SerpApiBackend(settings, limiter, publish)
     else:
+        # Imported here: bm25s, numpy and the stemmer are the local corpus's alone (a
+        # fifth of the adapter's start-up), not a SerpAPI deployment's.
+        from hypereyes_search.backends.local import LocalBackend
+
         backend = LocalBackend(settings.SEARCH_CORPUS_DIR)
     cache = SearchCache(
         redis,

@@ -4,6 +4,9 @@ async with SearchClient("http://127.0.0.1:8090") as search:
     response = await search.search([text("Eileen Collins"), image_bytes(png)], top_k=3)
     for result in response.results:
         print(result.error or [item.title for item in result.items])
+
+An API key's recorded searches are read and deleted in Redis by
+`hypereyes_search.recordings`, which the gateway imports without this module's HTTP stack.
 """
 
 import base64
@@ -36,19 +39,15 @@ from hypereyes_search.api import (
     SearchResponse,
     TextEntry,
 )
-from hypereyes_search.recordings import Recording, Recordings
 
 __all__ = [
     "CacheControl",
-    "Recording",
-    "Recordings",
     "SearchClient",
     "SearchClientError",
     "image_bytes",
     "image_ref",
     "text",
 ]
-"""Beside the HTTP client, `Recordings`: an API key's recorded searches, in Redis."""
 
 log = logging.getLogger(__name__)
 

@@ -1,5 +1,5 @@
 """Search backends: `local` (offline corpus) and `serpapi` (Google through SerpAPI)."""
 
-from hypereyes_search.backends.base import Backend, BackendError, ImageQuery
+from hypereyes_search.backends.base import Backend, BackendError, CorpusError, ImageQuery
 
-__all__ = ["Backend", "BackendError", "ImageQuery"]
+__all__ = ["Backend", "BackendError", "CorpusError", "ImageQuery"]

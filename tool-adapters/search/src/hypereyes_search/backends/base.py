@@ -19,6 +19,11 @@ from hypereyes.images import (
 from hypereyes_search.api import ErrorType, SearchItem
 
 
+class CorpusError(ValueError):
+    """The local backend's corpus can't be read: a service that starts on it stops, saying
+    why."""
+
+
 class BackendError(Exception):
     """A search that failed; `type` is the entry's error type, `message` safe to show."""
 

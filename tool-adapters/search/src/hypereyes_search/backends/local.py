@@ -31,17 +31,13 @@ from pydantic import BaseModel, ValidationError
 
 from hypereyes.images import decode_image
 from hypereyes_search.api import SearchItem
-from hypereyes_search.backends.base import ImageQuery
+from hypereyes_search.backends.base import CorpusError, ImageQuery
 
 _WORD = re.compile(r"(?u)\b\w\w+\b")
 _STOPWORDS = frozenset(STOPWORDS_EN)
 _HASH_BITS_UNRELATED = 32
 
 _Record = TypeVar("_Record", bound=BaseModel)
-
-
-class CorpusError(ValueError):
-    pass
 
 
 class Document(BaseModel):
