@@ -61,7 +61,7 @@ check: lint
 	.venv/bin/python -m pytest -m "not procs and not slow and not vllm and not guidellm and not containers" \
 	  --durations=10 $(PYTEST_ARGS)
 test: lint prometheus chromium $(K6)
-	.venv/bin/python -m pytest --durations=25 $(PYTEST_ARGS)
+	.venv/bin/python -m pytest -n 2 --dist loadfile --durations=25 $(PYTEST_ARGS)
 
 # The slow tier: the scale tests (a thousand clients waiting on one gateway), minutes each.
 test-slow: env
