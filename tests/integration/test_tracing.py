@@ -19,6 +19,8 @@ from hypereyes_cli.supervisor import free_port, wait_until
 from tests.conftest import FAKE_SERPAPI_KEY
 
 TRACE_ID = "4bf92f3577b34da6a3ce929d0e0e4736"
+ADAPTER_SEARCH = ("hypereyes-search", "POST /v1/search")
+"""The adapter's span of one search request: the run makes two."""
 
 
 @dataclass(frozen=True)
@@ -119,14 +121,22 @@ def test_one_ask_is_one_trace_from_the_gateway_to_the_upstream(
 
     def complete() -> bool:
         names = [s.name for s in traced()]
-        return names.count("chat hypereyes-policy-sim") == 3 and {
-            "POST /v1/ask",
-            "invoke_agent hypereyes",
-            "execute_tool image_search",
-            "execute_tool text_search",
-            "serpapi google_lens",
-            "serpapi google",
-        } <= set(names)
+        # Each service exports in batches of its own: the adapter's second search may come
+        # after every other span.
+        searches = [s for s in traced() if (s.service, s.name) == ADAPTER_SEARCH]
+        return (
+            names.count("chat hypereyes-policy-sim") == 3
+            and len(searches) == 2
+            and {
+                "POST /v1/ask",
+                "invoke_agent hypereyes",
+                "execute_tool image_search",
+                "execute_tool text_search",
+                "serpapi google_lens",
+                "serpapi google",
+            }
+            <= set(names)
+        )
 
     wait_until(complete, timeout_s=30, what="the run's spans from every service")
     trace = traced()
@@ -155,7 +165,7 @@ def test_one_ask_is_one_trace_from_the_gateway_to_the_upstream(
         for c in chats
     ]
     assert sent == [(1, 0), (2, 1), (0, 3)]
-    assert [s.name for s in children if s.service == "hypereyes-search"] == ["POST /v1/search"] * 2
+    assert [s.name for s in children if s.service == "hypereyes-search"] == [ADAPTER_SEARCH[1]] * 2
     for upstream in (s for s in trace if s.name.startswith("serpapi ")):
         chain = ancestors(upstream, trace)
         assert chain[:2] == [

@@ -1,17 +1,17 @@
 """One way for every service to expose Prometheus metrics and to trace with OpenTelemetry."""
 
 import logging
+from typing import TYPE_CHECKING
 
 from fastapi import FastAPI, Response
 from opentelemetry import trace
-from opentelemetry.exporter.otlp.proto.http.trace_exporter import OTLPSpanExporter
-from opentelemetry.sdk.resources import SERVICE_NAME, Resource
-from opentelemetry.sdk.trace import SpanProcessor, TracerProvider
-from opentelemetry.sdk.trace.export import BatchSpanProcessor
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from hypereyes import multiprocess
 from hypereyes.settings import ServiceSettings
+
+if TYPE_CHECKING:
+    from opentelemetry.sdk.trace import SpanProcessor, TracerProvider
 
 #: Shared histogram buckets (seconds) for request and upstream latencies.
 LATENCY_BUCKETS_S = (
@@ -37,8 +37,8 @@ def setup_tracing(
     service_name: str,
     settings: ServiceSettings,
     *,
-    processor: SpanProcessor | None = None,
-) -> TracerProvider | None:
+    processor: "SpanProcessor | None" = None,
+) -> "TracerProvider | None":
     """Install this process's tracer provider, when there is somewhere to send spans.
 
     Spans are exported over OTLP/HTTP when `OTEL_EXPORTER_OTLP_ENDPOINT` is set, and to
@@ -48,6 +48,13 @@ def setup_tracing(
     """
     if not settings.OTEL_EXPORTER_OTLP_ENDPOINT and processor is None:
         return None
+    # The SDK and the OTLP exporter (protobuf, requests) are imported only here: a
+    # service that sends no spans doesn't pay for them at every start.
+    from opentelemetry.exporter.otlp.proto.http.trace_exporter import OTLPSpanExporter
+    from opentelemetry.sdk.resources import SERVICE_NAME, Resource
+    from opentelemetry.sdk.trace import TracerProvider
+    from opentelemetry.sdk.trace.export import BatchSpanProcessor
+
     resource = Resource.create({SERVICE_NAME: settings.OTEL_SERVICE_NAME or service_name})
     provider = TracerProvider(resource=resource)
     if settings.OTEL_EXPORTER_OTLP_ENDPOINT:
