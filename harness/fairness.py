@@ -117,8 +117,9 @@ async def crops_of_a_run(hx: Stack, http: httpx.AsyncClient) -> list[str]:
     return [f"/v1/runs/{run}/images/img_{n}" for n in range(1, count)]
 
 
-async def abuse(hx: Stack, started: asyncio.Event, until: asyncio.Event) -> Abuse:
-    """Every abuse at once, over and over, from `started` until `until` is set."""
+async def abuse(hx: Stack, started: Event, until: Event) -> Abuse:
+    """Every abuse at once, over and over, from `started` until `until` is set (events of
+    the scenario's process: neither call blocks)."""
     seen = Abuse(began=time.monotonic())
     headers = hx.headers(ABUSIVE)
     big = [("image", (f"noise-{n}.png", noise_png(1400, n), "image/png")) for n in range(2)]
@@ -220,22 +221,8 @@ async def scenario(
 def _abuser(hx: Stack, nice: int, started: Event, until: Event, out: "Queue[Abuse | str]") -> None:
     """The abusive client's process: the abuse from when it is set up until `until`."""
     os.nice(nice)
-
-    async def main() -> Abuse:
-        began, ending = asyncio.Event(), asyncio.Event()
-        abusing = asyncio.create_task(abuse(hx, began, ending))
-        ready = asyncio.create_task(began.wait())
-        await asyncio.wait([abusing, ready], return_when=asyncio.FIRST_COMPLETED)
-        if abusing.done():  # it failed before it began: say why
-            ready.cancel()
-            return await abusing
-        started.set()
-        await asyncio.to_thread(until.wait)
-        ending.set()
-        return await abusing
-
     try:
-        out.put(asyncio.run(main()))
+        out.put(asyncio.run(abuse(hx, started, until)))
     except Exception as exc:  # the parent raises it: a failed set-up is the scenario's
         out.put(f"the abusive client failed: {exc!r}")
 

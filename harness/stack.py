@@ -95,17 +95,17 @@ def stack(
         # all start at once: a stack is up in the time of its slowest service, not the sum.
         adapter_port, public_port, sim_port, worker_port, gateway_port = free_ports(5)
         adapter_url = f"http://127.0.0.1:{adapter_port}"
-        if policy_url is None:
-            policy_url = f"http://127.0.0.1:{sim_port}/v1"
-            sim_env = {**common, **(sim_env or {})}
-        else:
-            sim_env = None
         adapter = {
             "REDIS_URL": redis_url,
             "SEARCH_PUBLIC_PORT": str(public_port),
             **common,
             **(adapter_env or {}),
         }
+        starts = [functools.partial(start_search_adapter, adapter, adapter_port)]
+        if policy_url is None:
+            policy_url = f"http://127.0.0.1:{sim_port}/v1"
+            sim = {**common, **(sim_env or {})}
+            starts.append(functools.partial(start_policy_sim, sim, sim_port))
         worker = {
             "REDIS_URL": redis_url,
             "POLICY_URL": policy_url,
@@ -121,24 +121,20 @@ def stack(
             **common,
             **{k: str(v) for k, v in gateway_env.items()},
         }
-        starts = [
-            functools.partial(start_search_adapter, adapter, adapter_port),
-            functools.partial(start_worker, worker, worker_port),
-            functools.partial(start_gateway, gateway, gateway_port),
-        ]
-        if sim_env is not None:
-            starts.insert(1, functools.partial(start_policy_sim, sim_env, sim_port))
-        procs = start_all(starts)
+        starts.append(functools.partial(start_worker, worker, worker_port))
+        starts.append(functools.partial(start_gateway, gateway, gateway_port))
+        started = start_all(starts)
+        procs = [proc for proc, _ in started]
         try:
             yield Stack(
                 redis_url,
-                procs[-1][1],
+                started[-1][1],
                 f"http://localhost:{images_port}",
                 images_port,
-                procs=[proc for proc, _ in procs],
+                procs=procs,
             )
         finally:
-            stop_all([proc for proc, _ in procs], TEARDOWN_GRACE_S)
+            stop_all(procs, TEARDOWN_GRACE_S)
 
 
 @contextlib.contextmanager

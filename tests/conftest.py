@@ -58,9 +58,14 @@ def pytest_deselected(items: list[pytest.Item]) -> None:
     _LEFT_OUT.extend(items)
 
 
+def _quick(config: pytest.Config) -> bool:
+    """Whether this is the quick tier: `-m "not procs"`, as `make check` runs."""
+    return "not procs" in (config.option.markexpr or "")
+
+
 def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
     """In `make check`, one line: what it left out, for `make test`."""
-    if "not procs" not in (config.option.markexpr or ""):
+    if not _quick(config):
         return
     procs = sum(1 for item in _LEFT_OUT if item.get_closest_marker("procs"))
     terminalreporter.write_line(
@@ -73,7 +78,7 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
 def pytest_configure(config: pytest.Config) -> None:
     """With `-m "not procs"` (`make check`), a test that starts a process anyway fails
     and says how to mark it, rather than quietly making the quick tier slow."""
-    if "not procs" not in (config.option.markexpr or ""):
+    if not _quick(config):
         return
 
     def refuse(self: subprocess.Popen[Any], args: Any, *rest: Any, **kwargs: Any) -> None:

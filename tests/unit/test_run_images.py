@@ -73,19 +73,27 @@ async def test_crops_are_cut_a_few_at_a_time_and_a_full_queue_is_busy() -> None:
     assert turns == ["img_1", "img_2", "img_3"] and recutter.waiting == 0
 
 
+def flood(
+    recutter: Recutter, turns: list[str], count: int, held: asyncio.Event
+) -> "list[asyncio.Task[bytes]]":
+    """`count` of A's crops, `a0`…: the first holds its slot until `held` is set, the
+    others wait behind it."""
+    first = cut(recutter, "a0", turns, "A", held)
+    return [first, *(cut(recutter, f"a{n}", turns, "A") for n in range(1, count))]
+
+
 async def test_tenants_take_turns_so_one_waits_behind_one_cut_of_each_other() -> None:
     """Eight of A's crops are in (one cutting, seven waiting) when B asks for one: B's is
     the third cut — after the one running and one of A's — not the ninth."""
     recutter = Recutter(at_once=1, waiting=16)
     turns: list[str] = []
     held = asyncio.Event()
-    flood = [cut(recutter, "a0", turns, "A", held)]
-    flood += [cut(recutter, f"a{n}", turns, "A") for n in range(1, 8)]
+    flooded = flood(recutter, turns, 8, held)
     await until(lambda: recutter.waiting == 7)
     mine = cut(recutter, "b0", turns, "B")
     await until(lambda: recutter.waiting == 8)
     held.set()
-    await asyncio.gather(*flood, mine)
+    await asyncio.gather(*flooded, mine)
     assert turns.index("b0") == 2, turns
     assert turns[:2] == ["a0", "a1"] and turns[3:] == [f"a{n}" for n in range(2, 8)]
 
@@ -96,21 +104,20 @@ async def test_a_full_queue_pushes_out_the_tenant_waiting_most() -> None:
     recutter = Recutter(at_once=1, waiting=4)
     turns: list[str] = []
     held = asyncio.Event()
-    flood = [cut(recutter, "a0", turns, "A", held)]
-    flood += [cut(recutter, f"a{n}", turns, "A") for n in range(1, 5)]
+    flooded = flood(recutter, turns, 5, held)
     await until(lambda: recutter.waiting == 4)
     busy = recuts("busy")
     b0 = cut(recutter, "b0", turns, "B")
-    await until(flood[4].done)
+    await until(flooded[4].done)
     b1 = cut(recutter, "b1", turns, "B")
-    await until(flood[3].done)
+    await until(flooded[3].done)
     with pytest.raises(ImagesBusy):
         await recutter.png(("run", "b2"), reader("b2", turns), ["img_1"], CUTS, tenant="B")
-    for pushed in flood[3:]:
+    for pushed in flooded[3:]:
         with pytest.raises(ImagesBusy):
             await pushed
     held.set()
-    await asyncio.gather(*flood[:3], b0, b1)
+    await asyncio.gather(*flooded[:3], b0, b1)
     assert sorted(turns) == ["a0", "a1", "a2", "b0", "b1"]
     assert recuts("busy") == busy + 3 and recutter.waiting == 0
 
