@@ -498,8 +498,11 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
 
     async def kill_whoever_starts_it() -> None:
         while True:
-            name = await owner(redis_async, poison)
-            if name is not None and name not in killed:
+            # A worker that takes it past its last attempt only fails it: it never runs it
+            # (so never dies of it), though it owns it for that moment.
+            held, attempts = await redis_async.hmget(run_key(poison), ["owner", "attempts"])
+            name = held.decode() if isinstance(held, bytes) else None
+            if name is not None and name not in killed and int(attempts or 0) <= 3:
                 killed.append(name)
                 proc, _ = procs.pop(int(name.rsplit("-", 2)[1]))
                 proc.kill()
@@ -521,10 +524,14 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
     assert all(r.answer == "A telescope." for r in others)
     for run_id, result in zip(innocents, others, strict=True):
         # Each died beside it twice, with no turn done, then went on; its time queued
-        # ended when a worker first started it (not at the take-overs).
+        # ended when a worker first started it (not at the take-overs). A worker killed
+        # the moment it took the poison may die before it records taking this one too,
+        # so a middle start can be missing from the stream, never from the count.
         started = [e.data for e in await collect(client, run_id) if isinstance(e.data, RunStarted)]
-        assert [(s.attempt, s.turn) for s in started] == [(1, 0), (2, 0), (3, 0)]
+        assert (started[0].attempt, started[-1].attempt) == (1, 3)
+        assert all(s.turn == 0 for s in started)
         info = await client.get(run_id)
+        assert info.attempts == 3
         assert info.started_at is not None
         queued_ms = round((info.started_at - info.created_at) * 1000, 3)
         assert result.latency_ms.queue_ms == pytest.approx(queued_ms, abs=0.01)
