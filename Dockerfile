@@ -24,6 +24,7 @@ COPY pyproject.toml uv.lock .python-version ./
 COPY cli cli
 COPY eval eval
 COPY gateway gateway
+COPY harness harness
 COPY services services
 COPY tool-adapters tool-adapters
 RUN --mount=type=secret,id=ca_bundle --mount=type=cache,target=/root/.cache \

@@ -11,7 +11,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from hypereyes_cli.supervisor import cpu_seconds
+from hypereyes_harness.supervisor import cpu_seconds
 from loadtests import report
 from loadtests.mosaics import build
 from loadtests.profiles import PROFILES

@@ -13,7 +13,7 @@ from typing import Any
 import httpx
 import yaml
 
-from hypereyes_cli.supervisor import Process, free_port, wait_until
+from hypereyes_harness.supervisor import Process, free_port, wait_until
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "prometheus"
 CONFIG = DEPLOY / "prometheus.yml"

@@ -11,7 +11,7 @@ import itertools
 import threading
 from collections.abc import Iterator
 
-from hypereyes_cli.supervisor import free_port
+from hypereyes_harness.supervisor import free_port
 
 CHUNK = 65_536
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import redis
 from redis.crc import key_slot
 
-from hypereyes_cli.supervisor import Process, free_port, redis_server_binary, wait_until
+from hypereyes_harness.supervisor import Process, free_port, redis_server_binary, wait_until
 
 SLOTS = 16384
 

@@ -13,8 +13,13 @@ import pytest
 import redis
 from redis.asyncio import Redis
 
-from harness.procs import Processes, start_fake_serpapi, start_policy_sim, start_search_adapter
-from hypereyes_cli.supervisor import Process, redis_server
+from hypereyes_harness.procs import (
+    Processes,
+    start_fake_serpapi,
+    start_policy_sim,
+    start_search_adapter,
+)
+from hypereyes_harness.supervisor import Process, redis_server
 
 FAKE_SERPAPI_KEY = "test-key"
 PROCESS_FIXTURES = frozenset(

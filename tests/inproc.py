@@ -2,7 +2,7 @@
 loopback port (the clients under test speak aiohttp, over a socket): no process of their
 own. Each app is built from a settings object (not the environment); uvicorn runs its
 lifespan as a server does, and answers 500 for an exception in it. Clients carry the
-service token (`harness.procs`)."""
+service token (`hypereyes_harness.procs`)."""
 
 import asyncio
 import contextlib
@@ -14,7 +14,7 @@ from typing import Any
 import httpx
 import uvicorn
 
-from harness.procs import SERVICE_AUTH
+from hypereyes_harness.procs import SERVICE_AUTH
 from hypereyes_policy_sim.app import create_app as create_policy_sim
 from hypereyes_policy_sim.settings import SimSettings
 from hypereyes_search.app import create_app as create_search_adapter

@@ -5,7 +5,7 @@ it is parsed, docs/security.md#bodies-that-take-long-to-parse).
 
     PYTHONPATH=. .venv/bin/python gateway/bench/bench_bodies.py [--rounds 5]
 
-Everything runs here as real processes (`harness/stack.py`); the probe is one httpx client,
+Everything runs here as real processes (`hypereyes_harness.stack`); the probe is one httpx client,
 one request every 20 ms. Printed, not asserted: p50, p99 and the worst probe, alone and
 under the attack, and their ratio in this run.
 """
@@ -16,8 +16,8 @@ import time
 
 import httpx
 
-from harness.fairness import HOSTILE
-from harness.stack import KEYS, stack
+from hypereyes_harness.stack import KEYS, stack
+from loadtests.fairness import HOSTILE
 
 
 def pct(values: list[float], q: float) -> float:

@@ -1,12 +1,12 @@
 """The fairness measurement of issue 32: the normal key's asks alone, then while another
-key abuses the gateway in every way at once (`harness/fairness.py`: parallel submits past
+key abuses the gateway in every way at once (`loadtests/fairness.py`: parallel submits past
 its run limit, big uploads past its bytes stored, bodies of many small values, half-open
 connections, crop floods); its p95 beside the abuse against alone, in one run.
 
     PYTHONPATH=. .venv/bin/python gateway/bench/bench_fairness.py \
         [--asks 20] [--abuser-nice 19]
 
-Real processes (`harness/stack.py`), policy-sim with 100 ms to a first token; the abusive
+Real processes (`hypereyes_harness.stack`), policy-sim with 100 ms to a first token; the abusive
 client in a process of its own, at the lowest CPU priority unless told otherwise (as if on
 a machine of its own). Printed, not asserted.
 """
@@ -14,7 +14,7 @@ a machine of its own). Printed, not asserted.
 import argparse
 import asyncio
 
-from harness.fairness import ABUSER_NICE, fairness_stack, p95, scenario
+from loadtests.fairness import ABUSER_NICE, fairness_stack, p95, scenario
 
 
 def run(asks: int, abuser_nice: int) -> None:

@@ -3,7 +3,7 @@
     make bench
     PYTHONPATH=. .venv/bin/python gateway/bench/bench_gateway.py --help
 
-Everything runs on this machine as real processes (`harness/stack.py`): a Redis server,
+Everything runs on this machine as real processes (`hypereyes_harness.stack`): a Redis server,
 the search adapter on the demo corpus, policy-sim with no simulated latency, one worker
 and one gateway; the load generator is httpx in this process, closed-loop, N requests in
 flight. Zero latency upstream means the figures are the system's own cost. Two requests:
@@ -28,7 +28,7 @@ import time
 import httpx
 
 from demo.mosaics import HERE, MOSAICS
-from harness.stack import stack
+from hypereyes_harness.stack import stack
 
 TEXT_QUESTION = "What is the Hubble Space Telescope?"
 

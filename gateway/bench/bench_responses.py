@@ -3,7 +3,7 @@ how the rest are refused, how long until every taken one has ended.
 
     PYTHONPATH=. .venv/bin/python gateway/bench/bench_responses.py 300 1000
 
-For each count N: a new stack (`harness/stack.py`: Redis, the search adapter on the demo
+For each count N: a new stack (`hypereyes_harness.stack`: Redis, the search adapter on the demo
 corpus, policy-sim with 1 s per turn, one worker with room for every run, one gateway with
 no per-key limit in the way), then N clients at once, each `POST /v1/responses` with
 `background` and `stream`, read to its last event. Printed, not asserted: the status codes,
@@ -19,7 +19,7 @@ from typing import Any
 
 import httpx
 
-from harness.stack import Stack, stack
+from hypereyes_harness.stack import Stack, stack
 
 
 @dataclass

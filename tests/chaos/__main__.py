@@ -17,8 +17,8 @@ from pathlib import Path
 
 import httpx
 
-from harness.faults import SEARCH_CAP
 from hypereyes.redis_client import RedisClient
+from hypereyes_harness.faults import SEARCH_CAP
 from hypereyes_orchestrator.api import FINAL_STATUSES
 from hypereyes_orchestrator.store import RunStore
 from hypereyes_policy_sim import requestlog

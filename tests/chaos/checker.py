@@ -12,8 +12,8 @@ import statistics
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
-from harness.faults import SEARCH_CAP
 from hypereyes.redis_client import RedisClient
+from hypereyes_harness.faults import SEARCH_CAP
 from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.store import SUBMIT_INTERRUPTED, RunStore, events_key, run_id_of
 from hypereyes_policy_sim.requestlog import Answered, digest

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
-from hypereyes_cli.supervisor import Process
+from hypereyes_harness.supervisor import Process
 from tests.chaos.stack import ADAPTERS, GATEWAYS, VISIBILITY_TIMEOUT_S, WORKERS, ChaosStack
 
 Kind = Literal[

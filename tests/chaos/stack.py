@@ -12,19 +12,13 @@ from pathlib import Path
 
 import httpx
 
-from harness.faults import SEARCH_CAP, SERPAPI_FAULTS
-from harness.procs import (
-    SERVICE_AUTH,
-    start_fake_serpapi,
-    start_gateway,
-    start_policy_sim,
-    start_search_adapter,
-    start_worker,
-)
 from hypereyes.redis_client import RedisClient, create_redis
 from hypereyes.settings import ServiceSettings
-from hypereyes_cli.supervisor import Process, RedisServer, free_port, free_ports
 from hypereyes_gateway.auth import digest
+from hypereyes_harness.faults import SEARCH_CAP, SERPAPI_FAULTS
+from hypereyes_harness.procs import SERVICE_AUTH, Service, start_fake_serpapi
+from hypereyes_harness.stack import Ports, StackSpec
+from hypereyes_harness.supervisor import Process, RedisServer, free_port, free_ports
 from hypereyes_orchestrator.store import STREAM
 from tests.balancer import Balancer
 from tests.cluster import ClusterServers
@@ -57,8 +51,9 @@ class Slot:
 class ChaosStack:
     folder: Path
     redis: RedisServer | ClusterServers
+    seed: int
     fake_serpapi: str = ""
-    policy: str = ""
+    policy_port: int = 0
     balancer: Balancer | None = None
     public: Balancer | None = None
     """The adapters' public listeners behind their own Service, which SerpAPI reaches."""
@@ -83,61 +78,78 @@ class ChaosStack:
         return [f"http://127.0.0.1:{slot.port}" for slot in self.gateways]
 
     @property
+    def policy(self) -> str:
+        return f"http://127.0.0.1:{self.policy_port}"
+
+    @property
     def cluster(self) -> bool:
         return isinstance(self.redis, ClusterServers)
 
-    def _common(self) -> dict[str, str]:
-        return {"REDIS_URL": self.redis.url, "REDIS_CLUSTER": str(self.cluster).lower()}
+    def spec(self) -> StackSpec:
+        """The campaign's stack: every replica's settings, from its slots' ports."""
+        assert self.balancer is not None and self.public is not None
+        return StackSpec(
+            self.redis.url,
+            Ports(
+                search=[slot.port for slot in self.adapters],
+                search_public=[slot.public_port for slot in self.adapters],
+                policy=self.policy_port,
+                workers=[],  # each start its own port: `start_worker`
+                gateways=[slot.port for slot in self.gateways],
+            ),
+            search_url=self.balancer.url,
+            # SerpAPI fetches the crops from the public Service: any replica's listener.
+            public_base_url=self.public.url,
+            common={"REDIS_CLUSTER": str(self.cluster).lower()},
+            search={
+                "SEARCH_BACKEND": "serpapi",
+                "SERPAPI_API_KEY": FAKE_SERPAPI_KEY,
+                "SERPAPI_BASE_URL": self.fake_serpapi,
+                "SERPAPI_TIMEOUT_S": "1.5",
+                "SERPAPI_BACKOFF_S": "0.05",
+                "SERPAPI_BACKOFF_MAX_S": "1",
+                "SEARCH_MAX_INFLIGHT": str(SEARCH_CAP),
+                "SEARCH_URL_SIGNING_KEY": "chaos-signing-key",
+            },
+            policy={
+                "SIM_CONTROL": "true",
+                "SIM_REQUEST_LOG": str(self.request_log),
+                "SIM_TTFT_MS": str(TTFT_MS),
+                "SIM_JITTER": "0.5",
+                "SIM_SEED": str(self.seed),
+            },
+            worker={
+                "ORCH_VISIBILITY_TIMEOUT_S": str(VISIBILITY_TIMEOUT_S),
+                "ORCH_HEARTBEAT_S": "0.5",
+                "ORCH_DRAIN_TIMEOUT_S": "5",
+                "POLICY_TIMEOUT_S": str(POLICY_TIMEOUT_S),
+                "POLICY_BACKOFF_S": "0.2",
+            },
+            gateway={
+                "HYPEREYES_API_KEYS": digest(API_KEY),
+                "GATEWAY_RATE_LIMIT_RPM": "100000",
+                "GATEWAY_MAX_CONCURRENT_RUNS": "100000",
+            },
+        )
 
     def redis_client(self) -> RedisClient:
         return create_redis(ServiceSettings(REDIS_URL=self.redis.url, REDIS_CLUSTER=self.cluster))
 
-    async def start_worker(self, slot: Slot) -> None:
-        assert self.balancer is not None
+    async def _start(self, slot: Slot, service: Service) -> None:
         slot.starts += 1
-        env = {
-            **self._common(),
-            "POLICY_URL": f"{self.policy}/v1",
-            "SEARCH_URL": self.balancer.url,
-            "ORCH_VISIBILITY_TIMEOUT_S": str(VISIBILITY_TIMEOUT_S),
-            "ORCH_HEARTBEAT_S": "0.5",
-            "ORCH_DRAIN_TIMEOUT_S": "5",
-            "POLICY_TIMEOUT_S": str(POLICY_TIMEOUT_S),
-            "POLICY_BACKOFF_S": "0.2",
-            "ORCH_WORKER_NAME": f"{slot.name}-{slot.starts}",
-        }
+        slot.process = await asyncio.to_thread(service.start, self.logs)
+
+    async def start_worker(self, slot: Slot) -> None:
         # A replacement worker is a new pod: a new name, a new port.
         slot.port = free_port()
-        slot.process, _ = await asyncio.to_thread(start_worker, env, slot.port, self.logs)
+        name = f"{slot.name}-{slot.starts + 1}"
+        await self._start(slot, self.spec().worker_at(slot.port, ORCH_WORKER_NAME=name))
 
     async def start_adapter(self, slot: Slot) -> None:
-        assert self.public is not None
-        slot.starts += 1
-        env = {
-            **self._common(),
-            "SEARCH_BACKEND": "serpapi",
-            "SERPAPI_API_KEY": FAKE_SERPAPI_KEY,
-            "SERPAPI_BASE_URL": self.fake_serpapi,
-            "SERPAPI_TIMEOUT_S": "1.5",
-            "SERPAPI_BACKOFF_S": "0.05",
-            "SERPAPI_BACKOFF_MAX_S": "1",
-            "SEARCH_MAX_INFLIGHT": str(SEARCH_CAP),
-            "SEARCH_URL_SIGNING_KEY": "chaos-signing-key",
-            # SerpAPI fetches the crops from the public Service: any replica's listener.
-            "SEARCH_PUBLIC_PORT": str(slot.public_port),
-            "PUBLIC_BASE_URL": self.public.url,
-        }
-        slot.process, _ = await asyncio.to_thread(start_search_adapter, env, slot.port, self.logs)
+        await self._start(slot, self.spec().adapters[self.adapters.index(slot)])
 
     async def start_gateway(self, slot: Slot) -> None:
-        slot.starts += 1
-        env = {
-            **self._common(),
-            "HYPEREYES_API_KEYS": digest(API_KEY),
-            "GATEWAY_RATE_LIMIT_RPM": "100000",
-            "GATEWAY_MAX_CONCURRENT_RUNS": "100000",
-        }
-        slot.process, _ = await asyncio.to_thread(start_gateway, env, slot.port, self.logs)
+        await self._start(slot, self.spec().gateways[self.gateways.index(slot)])
 
     async def start_redis(self) -> None:
         await asyncio.to_thread(self.redis.start)
@@ -181,7 +193,7 @@ async def chaos_stack(folder: Path, seed: int, *, cluster: bool) -> AsyncIterato
         if cluster
         else RedisServer(folder / "redis", log_dir=logs)
     )
-    stack = ChaosStack(folder, redis)
+    stack = ChaosStack(folder, redis, seed)
     try:
         await stack.start_redis()
         fake, stack.fake_serpapi = await asyncio.to_thread(start_fake_serpapi, None, 0, stack.logs)
@@ -191,26 +203,23 @@ async def chaos_stack(folder: Path, seed: int, *, cluster: bool) -> AsyncIterato
                 f"{stack.fake_serpapi}/_control/config", json=SERPAPI_FAULTS
             )
             response.raise_for_status()
-        sim_env = {
-            "SIM_CONTROL": "true",
-            "SIM_REQUEST_LOG": str(stack.request_log),
-            "SIM_TTFT_MS": str(TTFT_MS),
-            "SIM_JITTER": "0.5",
-            "SIM_SEED": str(seed),
-        }
-        sim, stack.policy = await asyncio.to_thread(start_policy_sim, sim_env, None, stack.logs)
-        stack._others.append(sim)
-        ports = free_ports(2 * ADAPTERS)  # all different: each adapter listens on two
+        ports = free_ports(2 * ADAPTERS + 1 + GATEWAYS)  # all different: each adapter has two
+        stack.policy_port = ports.pop()
         stack.adapters = [
             Slot(f"adapter-{i + 1}", ports[2 * i], ports[2 * i + 1]) for i in range(ADAPTERS)
         ]
+        stack.gateways = [
+            Slot(f"gateway-{i + 1}", port) for i, port in enumerate(ports[2 * ADAPTERS :])
+        ]
+        stack.workers = [Slot(f"worker-{i + 1}", 0) for i in range(WORKERS)]
         stack.balancer = Balancer([slot.port for slot in stack.adapters])
         stack.public = Balancer([slot.public_port for slot in stack.adapters])
         with stack.balancer.running(), stack.public.running():
+            sim = stack.spec().policy_sim
+            assert sim is not None
+            stack._others.append(await asyncio.to_thread(sim.start, stack.logs))
             await asyncio.gather(*(stack.start_adapter(slot) for slot in stack.adapters))
-            stack.workers = [Slot(f"worker-{i + 1}", 0) for i in range(WORKERS)]
             await asyncio.gather(*(stack.start_worker(slot) for slot in stack.workers))
-            stack.gateways = [Slot(f"gateway-{i + 1}", free_port()) for i in range(GATEWAYS)]
             await asyncio.gather(*(stack.start_gateway(slot) for slot in stack.gateways))
             yield stack
     finally:

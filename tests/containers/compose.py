@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import ROOT, SERVICE_TOKEN
-from hypereyes_cli.supervisor import free_ports
 from hypereyes_gateway.auth import digest
+from hypereyes_harness.procs import ROOT, SERVICE_TOKEN
+from hypereyes_harness.supervisor import free_ports
 
 FILES = ("docker-compose.yml", "docker-compose.hostnet.yml")
 BINARY = os.environ.get("HYPEREYES_COMPOSE", str(ROOT / ".tools/bin/docker-compose"))

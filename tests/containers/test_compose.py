@@ -12,7 +12,7 @@ import httpx
 import pytest
 import yaml
 
-from harness.procs import ROOT
+from hypereyes_harness.procs import ROOT
 from tests.containers.compose import (
     BINARY,
     HEADERS,

@@ -18,7 +18,7 @@ import httpx
 import pytest
 from docker.models.containers import Container
 
-from hypereyes_cli.supervisor import free_port, wait_until
+from hypereyes_harness.supervisor import free_port, wait_until
 from tests.containers.compose import HEADERS, ask, base_image, ca_bundle, port_variables, project
 from tests.containers.inside import run_in
 from tests.sse import frames

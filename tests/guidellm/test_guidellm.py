@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from harness.procs import ROOT
-from harness.stack import Stack, stack
+from hypereyes_harness.procs import ROOT
+from hypereyes_harness.stack import Stack, stack
 
 pytestmark = pytest.mark.guidellm
 GUIDELLM = Path(os.environ.get("HYPEREYES_GUIDELLM", ROOT / ".tools/guidellm/bin/guidellm"))

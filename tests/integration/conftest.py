@@ -17,7 +17,7 @@ import pytest
 import redis
 from redis.asyncio import Redis
 
-from harness.stack import Stack
+from hypereyes_harness.stack import Stack
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.engine import Engine
 from hypereyes_orchestrator.policy import PolicyClient

@@ -14,8 +14,8 @@ from typing import Any
 import httpx
 import pytest
 
-from hypereyes_cli.supervisor import free_port, port_is_free, wait_until
 from hypereyes_cli.up import _examples
+from hypereyes_harness.supervisor import free_port, port_is_free, wait_until
 
 pytestmark = pytest.mark.procs  # the CLI as a process, and the stacks it starts
 

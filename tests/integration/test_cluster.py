@@ -19,17 +19,12 @@ import redis
 
 from demo.mosaics import HERE as DEMO
 from demo.mosaics import MOSAICS
-from harness.procs import (
-    Processes,
-    start_gateway,
-    start_policy_sim,
-    start_search_adapter,
-    start_worker,
-)
 from hypereyes.redis_client import create_redis
 from hypereyes.settings import ServiceSettings
-from hypereyes_cli.supervisor import Process
 from hypereyes_gateway.auth import digest
+from hypereyes_harness.procs import Processes, start_gateway, start_search_adapter
+from hypereyes_harness.stack import Ports, StackSpec
+from hypereyes_harness.supervisor import Process, free_port
 from hypereyes_orchestrator.store import STREAM, WORKERS, events_key, run_id_of, run_key
 from hypereyes_search.client import SearchClient, text
 from tests.cluster import redis_cluster
@@ -56,29 +51,30 @@ def nodes() -> Iterator[list[str]]:
 
 @pytest.fixture(scope="module")
 def stack(nodes: list[str]) -> Iterator[ClusterStack]:
+    spec = StackSpec(
+        nodes[1],
+        Ports.free(workers=2),
+        common={"REDIS_CLUSTER": "true"},
+        policy={"SIM_TTFT_MS": "400"},
+        worker={"ORCH_HEARTBEAT_S": "0.2", "ORCH_VISIBILITY_TIMEOUT_S": "2"},
+        gateway={
+            "GATEWAY_RATE_LIMIT_RPM": "10000",
+            "GATEWAY_MAX_CONCURRENT_RUNS": "100",
+            "HYPEREYES_API_KEYS": digest(KEY),
+        },
+    )
     procs = Processes()
-    env = {"REDIS_URL": nodes[1], "REDIS_CLUSTER": "true"}
-    try:
-        _, adapter = procs.keep(start_search_adapter(env))
-        _, sim = procs.keep(start_policy_sim({"SIM_TTFT_MS": "400"}))
-        worker_env = {
-            **env,
-            "POLICY_URL": f"{sim}/v1",
-            "SEARCH_URL": adapter,
-            "ORCH_HEARTBEAT_S": "0.2",
-            "ORCH_VISIBILITY_TIMEOUT_S": "2",
-        }
 
-        def more() -> Process:
-            return procs.keep(start_worker(worker_env))[0]
+    def more() -> Process:
+        worker = spec.worker_at(free_port())
+        return procs.keep((worker.start(), worker.url))[0]
 
-        workers = [more(), more()]
-        limits = {"GATEWAY_RATE_LIMIT_RPM": "10000", "GATEWAY_MAX_CONCURRENT_RUNS": "100"}
-        gateway_env = {**env, **limits, "HYPEREYES_API_KEYS": digest(KEY)}
-        _, gateway = procs.keep(start_gateway(gateway_env))
-        yield ClusterStack(nodes, gateway, adapter, more, workers)
-    finally:
-        procs.stop_all()
+    with spec.running() as started:
+        workers = [proc for proc in started if proc.name.startswith("orchestrator")]
+        try:
+            yield ClusterStack(nodes, spec.gateways[0].url, spec.adapters[0].url, more, workers)
+        finally:
+            procs.stop_all()
 
 
 @pytest.fixture

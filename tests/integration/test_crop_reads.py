@@ -20,7 +20,7 @@ import pytest
 from PIL import Image
 from prometheus_client.parser import text_string_to_metric_families
 
-from harness.stack import Stack, stack
+from hypereyes_harness.stack import Stack, stack
 from tests.waits import eventually
 
 READS_PER_MIN = 100

@@ -17,10 +17,10 @@ import pytest
 import redis
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
-from harness.stack import stack
 from hypereyes.images import content_hash
-from hypereyes_cli.supervisor import Process, free_port, wait_until
+from hypereyes_harness.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
+from hypereyes_harness.stack import stack
+from hypereyes_harness.supervisor import Process, free_port, wait_until
 from hypereyes_search.signing import ImageURLSigner
 from tests.cluster import ClusterServers
 from tests.conftest import AdapterFactory
@@ -92,19 +92,12 @@ def test_the_public_listener_serves_a_signed_image_and_404_to_everything_else(
         assert sample in metrics, outcome
 
 
-def _url(proc: Process) -> str:
-    """Where a service started with `--port P` (`harness.procs`) listens."""
-    assert isinstance(proc.popen.args, list)
-    argv = [str(arg) for arg in proc.popen.args]
-    return f"http://127.0.0.1:{argv[argv.index('--port') + 1]}"
-
-
 @pytest.mark.procs
 def test_no_service_redirects_a_trailing_slash_nor_names_the_requests_host() -> None:
     """FastAPI's redirect_slashes would answer `/v1/runs/` with a redirect to
     `http://<Host>/v1/runs`: a Host a client chose, reflected. Every app says 404."""
     with stack() as running:
-        urls = {proc.name: _url(proc) for proc in running.procs}
+        urls = {service.name: service.url for service in running.spec.services()}
         adapter, auth = urls["search-adapter"], running.headers()
         checks = [
             (running.gateway, "/v1/runs/", auth),
@@ -113,7 +106,7 @@ def test_no_service_redirects_a_trailing_slash_nor_names_the_requests_host() -> 
             (urls["orchestrator"], "/readyz/", {}),
             (adapter, "/v1/search/", SERVICE_AUTH),
             (adapter, "/healthz/", SERVICE_AUTH),
-            (PUBLIC_URLS[adapter], "/v1/images/x/", {}),
+            (f"http://127.0.0.1:{running.spec.ports.search_public[0]}", "/v1/images/x/", {}),
             (urls["policy-sim"], "/v1/models/", SERVICE_AUTH),
         ]
         for base, path, headers in checks:

@@ -21,7 +21,7 @@ import httpx
 import pytest
 
 from demo.mosaics import HERE, MOSAICS, Mosaic
-from hypereyes_cli.supervisor import free_port
+from hypereyes_harness.supervisor import free_port
 from hypereyes_orchestrator import events
 from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.engine import RunAbandoned, RunHooks

@@ -15,8 +15,6 @@ import httpx
 import pytest
 
 from demo.bench.build import HERE as DEMO_BENCH
-from harness.procs import ROOT, start_fake_judge, start_fake_serpapi
-from harness.stack import Stack, stack
 from hypereyes.protocol.prompts import judge_prompt
 from hypereyes_cli.main import main
 from hypereyes_eval import records
@@ -25,6 +23,8 @@ from hypereyes_eval.judges.llm import LLMJudge
 from hypereyes_eval.records import Record
 from hypereyes_eval.report import markdown
 from hypereyes_eval.scoring import by_category
+from hypereyes_harness.procs import ROOT, start_fake_judge, start_fake_serpapi
+from hypereyes_harness.stack import Stack, stack
 from tests.conftest import FAKE_SERPAPI_KEY
 
 DEMO_ROWS = [json.loads(line) for line in (DEMO_BENCH / "demo.jsonl").read_text().splitlines()]

@@ -1,5 +1,5 @@
 """The fairness test of issue 32: one key abuses the gateway in every way at once
-(`harness/fairness.py`) while another asks normally. The normal key's asks all complete;
+(`loadtests/fairness.py`) while another asks normally. The normal key's asks all complete;
 the abusive key gets 4xx, with `Retry-After` where waiting helps, never a 5xx and never a
 dropped connection; Redis holds no more of it than its budget. The normal key's latency
 beside the abuse against alone is printed here and measured by
@@ -10,9 +10,9 @@ from collections.abc import Iterator
 import pytest
 import redis
 
-from harness.fairness import ABUSIVE, STORED_MB, fairness_stack, p95, scenario
-from harness.stack import Stack
 from hypereyes.stored import BYTES_KEY, TOTAL
+from hypereyes_harness.stack import Stack
+from loadtests.fairness import ABUSIVE, STORED_MB, fairness_stack, p95, scenario
 
 MB = 1_000_000
 

@@ -15,8 +15,8 @@ from typing import Any
 
 import pytest
 
-from hypereyes_cli.supervisor import free_port
 from hypereyes_gateway.fetch import FetchError, ImageFetcher, Resolver, non_public_reason
+from hypereyes_harness.supervisor import free_port
 
 IMAGE = b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4
 MAX_BYTES = 100_000

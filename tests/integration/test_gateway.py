@@ -17,8 +17,8 @@ from PIL import Image
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
-from harness.stack import Stack, stack
 from hypereyes.images import crop_box, crop_source, decode_image
+from hypereyes_harness.stack import Stack, stack
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.store import run_key
 from tests.waits import eventually

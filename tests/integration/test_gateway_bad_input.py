@@ -21,7 +21,7 @@ import pytest
 from PIL import Image
 from redis.asyncio import Redis
 
-from harness.stack import Stack, stack
+from hypereyes_harness.stack import Stack, stack
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.store import STREAM, run_key
 from tests.waits import eventually

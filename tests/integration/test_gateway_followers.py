@@ -17,7 +17,7 @@ import httpx
 import pytest
 import redis
 
-from harness.stack import Stack, stack
+from hypereyes_harness.stack import Stack, stack
 
 GATEWAY_CONNECTIONS = 16
 """The bound the design promises for one gateway process, whatever its followers."""

@@ -12,7 +12,7 @@ import httpx
 import pytest
 
 from demo.mosaics import HERE, MOSAICS
-from harness.stack import Stack, stack
+from hypereyes_harness.stack import Stack, stack
 from hypereyes_orchestrator.client import OrchestratorClient
 from tests.waits import eventually
 

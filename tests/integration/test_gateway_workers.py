@@ -11,8 +11,8 @@ import httpx
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from harness.stack import Stack, stack
-from hypereyes_cli.supervisor import cpu_seconds, wait_until
+from hypereyes_harness.stack import Stack, stack
+from hypereyes_harness.supervisor import cpu_seconds, wait_until
 
 
 @pytest.fixture(scope="module")

@@ -19,10 +19,10 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
-from harness.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, Processes, start_gateway
 from hypereyes.connection_limits import RESERVED_FDS, ConnectionLimits
-from hypereyes_cli.supervisor import free_port, wait_until
 from hypereyes_gateway.auth import digest
+from hypereyes_harness.procs import PUBLIC_URLS, ROOT, SERVICE_AUTH, Processes, start_gateway
+from hypereyes_harness.supervisor import free_port, wait_until
 from tests.conftest import AdapterFactory
 
 pytestmark = pytest.mark.procs  # the services as processes

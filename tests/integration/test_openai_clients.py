@@ -13,7 +13,7 @@ from langchain_core.messages import HumanMessage
 from langchain_openai import ChatOpenAI
 
 from demo.mosaics import HERE, MOSAICS
-from harness.stack import Stack, stack
+from hypereyes_harness.stack import Stack, stack
 
 MOSAIC = MOSAICS[0]
 IMAGE = "data:image/jpeg;base64," + base64.b64encode((HERE / MOSAIC.file).read_bytes()).decode()

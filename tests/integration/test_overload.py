@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import httpx
 import pytest
 
-from harness.stack import Stack, stack
+from hypereyes_harness.stack import Stack, stack
 
 ARRIVALS_PER_S = 8
 SECONDS = 10

@@ -14,10 +14,10 @@ import pytest
 from PIL import Image
 
 from demo.mosaics import grid
-from harness.procs import SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
 from hypereyes.protocol import observations as obs
 from hypereyes.protocol.actions import parse_turn
-from hypereyes_cli.supervisor import Process
+from hypereyes_harness.procs import SERVICE_AUTH, SERVICE_TOKEN, start_policy_sim
+from hypereyes_harness.supervisor import Process
 from hypereyes_policy_sim import requestlog
 from hypereyes_search.settings import DEMO_CORPUS_DIR
 

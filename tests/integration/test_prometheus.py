@@ -19,9 +19,9 @@ import yaml
 from prometheus_client.metrics import MetricWrapperBase
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import ROOT
-from harness.stack import stack
-from hypereyes_cli.supervisor import Process
+from hypereyes_harness.procs import ROOT
+from hypereyes_harness.stack import stack
+from hypereyes_harness.supervisor import Process
 from loadtests.prometheus import prometheus as local_prometheus
 from tests.waits import eventually
 

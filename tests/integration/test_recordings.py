@@ -14,9 +14,9 @@ import pytest
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import ROOT
-from harness.stack import Stack, stack
 from hypereyes.stored import BYTES_KEY
+from hypereyes_harness.procs import ROOT
+from hypereyes_harness.stack import Stack, stack
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.events import ToolFinished
 

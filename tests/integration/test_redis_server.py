@@ -2,7 +2,7 @@
 
 import pytest
 
-from hypereyes_cli import supervisor
+from hypereyes_harness import supervisor
 
 pytestmark = pytest.mark.procs  # a Redis server
 
@@ -10,7 +10,7 @@ pytestmark = pytest.mark.procs  # a Redis server
 def test_without_a_system_redis_the_embedded_valkey_server_is_used(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setattr("hypereyes_cli.supervisor.shutil.which", lambda _: None)
+    monkeypatch.setattr("hypereyes_harness.supervisor.shutil.which", lambda _: None)
     binary = supervisor.redis_server_binary()
     assert "valkey" in binary
     with supervisor.redis_server() as url:

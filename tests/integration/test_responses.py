@@ -14,9 +14,9 @@ import openai
 import pytest
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import start_gateway
-from harness.stack import Stack, stack
 from hypereyes_gateway.auth import digest
+from hypereyes_harness.procs import start_gateway
+from hypereyes_harness.stack import Stack, stack
 from hypereyes_policy_sim import requestlog
 from tests.waits import eventually
 

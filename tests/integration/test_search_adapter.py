@@ -11,9 +11,9 @@ import pytest
 import redis
 from PIL import Image
 
-from harness.procs import PUBLIC_URLS, SERVICE_AUTH
 from hypereyes.images import content_hash, search_thumbnail
-from hypereyes_cli.supervisor import wait_until
+from hypereyes_harness.procs import PUBLIC_URLS, SERVICE_AUTH
+from hypereyes_harness.supervisor import wait_until
 from hypereyes_search.api import Entry
 from hypereyes_search.client import (
     CONNECTION_ATTEMPTS,
@@ -412,7 +412,7 @@ BAD_BODIES: list[tuple[str, bytes, str]] = [
 
 @pytest.fixture(scope="module")
 def strict_adapter(redis_url: str, fake_serpapi_session: str) -> Any:
-    from harness.procs import start_search_adapter
+    from hypereyes_harness.procs import start_search_adapter
     from tests.conftest import FAKE_SERPAPI_KEY
 
     proc, url = start_search_adapter(
@@ -487,8 +487,8 @@ async def test_an_unreadable_cached_value_is_a_miss_not_an_error(
 
 
 def test_a_lost_redis_is_a_503_for_the_batch_and_for_an_image_link(fake_serpapi: str) -> None:
-    from harness.procs import start_search_adapter
-    from hypereyes_cli.supervisor import redis_server
+    from hypereyes_harness.procs import start_search_adapter
+    from hypereyes_harness.supervisor import redis_server
 
     key = "a-signing-key-for-this-test"
     with redis_server() as private:

@@ -12,8 +12,8 @@ from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanE
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import SERVICE_AUTH, start_policy_sim, start_search_adapter
 from hypereyes.telemetry import setup_tracing
+from hypereyes_harness.procs import SERVICE_AUTH, start_policy_sim, start_search_adapter
 from hypereyes_orchestrator.app import create_app as worker_app
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_orchestrator.settings import OrchestratorSettings

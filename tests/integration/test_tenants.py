@@ -13,10 +13,10 @@ import httpx
 import pytest
 from redis import Redis
 
-from harness.fairness import HOSTILE, noise_png
-from harness.stack import Stack, stack
 from hypereyes.stored import BYTES_KEY, TOTAL
 from hypereyes_gateway.limits import RUNS_KEY
+from hypereyes_harness.stack import Stack, stack
+from loadtests.fairness import HOSTILE, noise_png
 
 MAX_RUNS = 8
 STORED_MB = 15

@@ -13,9 +13,9 @@ import pytest
 from opentelemetry.proto.collector.trace.v1.trace_service_pb2 import ExportTraceServiceRequest
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import SERVICE_TOKEN, start_fake_serpapi
-from harness.stack import Stack, stack
-from hypereyes_cli.supervisor import free_port, wait_until
+from hypereyes_harness.procs import SERVICE_TOKEN, start_fake_serpapi
+from hypereyes_harness.stack import Stack, stack
+from hypereyes_harness.supervisor import free_port, wait_until
 from tests.conftest import FAKE_SERPAPI_KEY
 
 TRACE_ID = "4bf92f3577b34da6a3ce929d0e0e4736"

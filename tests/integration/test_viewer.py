@@ -16,8 +16,8 @@ import pytest
 from playwright.sync_api import Browser, ConsoleMessage, Page, expect, sync_playwright
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import ROOT
-from harness.stack import Stack, stack
+from hypereyes_harness.procs import ROOT
+from hypereyes_harness.stack import Stack, stack
 from tests.balancer import Balancer
 
 

@@ -20,10 +20,10 @@ import redis
 from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
-from harness.procs import Processes, start_policy_sim, start_worker
 from hypereyes.images import content_hash
 from hypereyes.imagestore import ImageStore
-from hypereyes_cli.supervisor import Process, RedisServer
+from hypereyes_harness.procs import Processes, start_policy_sim, start_worker
+from hypereyes_harness.supervisor import Process, RedisServer
 from hypereyes_orchestrator.api import RunRequest
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.events import (

@@ -3,7 +3,7 @@ one. And its fault schedule: the same seed draws the same schedule."""
 
 import random
 
-from harness.faults import SEARCH_CAP
+from hypereyes_harness.faults import SEARCH_CAP
 from hypereyes_orchestrator.api import (
     Latency,
     RunInfo,

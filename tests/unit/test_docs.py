@@ -154,6 +154,7 @@ PACKAGES = {
     "hypereyes_cli": ROOT / "cli" / "src" / "hypereyes_cli",
     "hypereyes_eval": ROOT / "eval" / "src" / "hypereyes_eval",
     "hypereyes_gateway": ROOT / "gateway" / "src" / "hypereyes_gateway",
+    "hypereyes_harness": ROOT / "harness" / "src" / "hypereyes_harness",
     "hypereyes_orchestrator": ROOT / "services" / "orchestrator" / "src" / "hypereyes_orchestrator",
     "hypereyes_search": ROOT / "tool-adapters" / "search" / "src" / "hypereyes_search",
     "hypereyes_policy_sim": ROOT / "services" / "policy-sim" / "src" / "hypereyes_policy_sim",

@@ -1,5 +1,5 @@
 """Nothing outside `tests/` imports the tests: the benchmarks, load tests, the CLI and the
-services take what they share from `harness/` or a package of ours (issue 33)."""
+services take what they share from `hypereyes_harness` or another package of ours (issue 33)."""
 
 import ast
 from pathlib import Path
@@ -42,4 +42,4 @@ def test_no_file_outside_tests_imports_the_tests() -> None:
         for path in sources
         if (lines := _imports_tests(ast.parse(path.read_text(encoding="utf-8"))))
     }
-    assert not found, f"these import `tests` (take it from harness/ instead): {found}"
+    assert not found, f"these import `tests` (take it from hypereyes_harness instead): {found}"

@@ -3,11 +3,13 @@
 Redis (REDIS_URL, else one on 6379, else a private one, append-only in
 `.hypereyes/redis`), the search adapter (the local demo corpus unless a SerpAPI key is
 set), policy-sim unless POLICY_URL names a real vLLM, orchestrator workers and the gateway,
-as child processes; each is waited on until it is healthy. A development API key is made
+as child processes (the harness's `StackSpec`), all started at once and each waited on
+until it is healthy before anything is printed. A development API key is made
 once (`.hypereyes/dev_api_key`) unless HYPEREYES_API_KEYS is set. Ctrl-C stops everything.
 """
 
 import contextlib
+import dataclasses
 import hashlib
 import os
 import secrets
@@ -20,11 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 
-from hypereyes_cli.supervisor import (
+from hypereyes_harness.procs import Service
+from hypereyes_harness.stack import GATEWAY, POLICY, SEARCH, WORKER, StackSpec, start
+from hypereyes_harness.stack import Ports as StackPorts
+from hypereyes_harness.supervisor import (
     Process,
     port_is_free,
     redis_reachable,
     redis_server,
+    stop_all,
 )
 
 DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
@@ -90,35 +96,9 @@ PY"""
 
 
 @dataclass(frozen=True)
-class _Service:
-    name: str
-    module: str
-    port: int
-    ready_path: str
-    port_flag: str
-    env: tuple[tuple[str, str], ...] = ()
-    """Its own settings, on top of those every service gets."""
-    also: tuple[tuple[int, str], ...] = ()
-    """Further ports it listens on, and the flag that moves each."""
-
-
-def _start(service: _Service, host: str, env: dict[str, str]) -> Process:
-    proc = Process(
-        service.name,
-        [sys.executable, "-m", service.module, "--host", host, "--port", str(service.port)],
-        env=env | dict(service.env),
-    )
-    try:
-        proc.wait_healthy(f"http://{host}:{service.port}{service.ready_path}", timeout_s=60)
-    except (RuntimeError, TimeoutError) as exc:
-        proc.stop()
-        raise SystemExit(f"hypereyes up: the {service.name} did not start: {exc}") from None
-    print(f"{service.name}: http://{host}:{service.port} (log: {proc.log_path})", flush=True)
-    return proc
-
-
-@dataclass(frozen=True)
 class Ports:
+    """Where `up` listens by default, each moved by its flag."""
+
     search: int = 8090
     search_public: int = 8089
     policy: int = 8000
@@ -126,83 +106,78 @@ class Ports:
     gateway: int = 8080
 
 
+def _label(service: Service, gateway_workers: int) -> str:
+    """What `up` calls a service when it prints where it listens."""
+    if service.kind == WORKER:
+        return "orchestrator worker" + (f" {service.replica}" if service.replica else "")
+    if service.kind == GATEWAY and gateway_workers > 1:
+        return f"gateway ({gateway_workers} processes)"
+    return {SEARCH: "search adapter", POLICY: "policy simulator"}.get(service.kind, service.kind)
+
+
+def _spec(host: str, ports: Ports, redis_url: str, workers: int, gateway_workers: int) -> StackSpec:
+    public = os.environ.get("PUBLIC_BASE_URL")
+    return StackSpec(
+        redis_url,
+        StackPorts(
+            search=[ports.search],
+            search_public=[ports.search_public],
+            policy=ports.policy,
+            workers=[ports.worker + n for n in range(workers)],
+            gateways=[ports.gateway],
+        ),
+        host=host,
+        policy_url=os.environ.get("POLICY_URL") or None,
+        public_base_url=public or None,
+        # One token for this stack's services: what they send each other.
+        common={
+            "HYPEREYES_SERVICE_TOKEN": os.environ.get("HYPEREYES_SERVICE_TOKEN")
+            or secrets.token_urlsafe(32)
+        },
+        gateway={"GATEWAY_WORKERS": str(gateway_workers)},
+    )
+
+
+def _check_ports(spec: StackSpec, ports: Ports) -> None:
+    """Every port free before anything starts: a taken one names the flag that moves it."""
+    flags = {
+        ports.search: "--search-port",
+        ports.search_public: "--search-public-port",
+        ports.policy: "--policy-port",
+        ports.gateway: "--gateway-port",
+    }
+    for service in spec.services():
+        for port in (service.port, *(also for also, _ in service.also)):
+            if not port_is_free(spec.host, port):
+                flag = flags.get(port, "--worker-port")
+                raise SystemExit(
+                    f"hypereyes up: port {port} on {spec.host} is taken; stop what uses it "
+                    f"or choose another with {flag}"
+                )
+
+
 def up(host: str, ports: Ports, *, workers: int = 1, gateway_workers: int = 1) -> None:
     """The stack, with `workers` orchestrator workers on the ports from `ports.worker` on
     (each its own process: runs spread over them through the one Redis stream) and
-    `gateway_workers` gateway processes on `ports.gateway`."""
-    search_port, policy_port = ports.search, ports.policy
-    public_port = ports.search_public
-    services = [
-        _Service(
-            "search adapter",
-            "hypereyes_search",
-            search_port,
-            "/readyz",
-            "--search-port",
-            env=(
-                ("SEARCH_PUBLIC_PORT", str(public_port)),
-                (
-                    "PUBLIC_BASE_URL",
-                    os.environ.get("PUBLIC_BASE_URL", f"http://{host}:{public_port}"),
-                ),
-            ),
-            also=((public_port, "--search-public-port"),),
-        )
-    ]
-    policy_url = os.environ.get("POLICY_URL")
-    if not policy_url:
-        policy_url = f"http://{host}:{policy_port}/v1"
-        services.append(
-            _Service(
-                "policy simulator", "hypereyes_policy_sim", policy_port, "/health", "--policy-port"
-            )
-        )
-    services += [
-        _Service(
-            "orchestrator worker" if workers == 1 else f"orchestrator worker {n + 1}",
-            "hypereyes_orchestrator",
-            ports.worker + n,
-            "/readyz",
-            "--worker-port",
-        )
-        for n in range(workers)
-    ]
-    services += [
-        _Service(
-            "gateway" if gateway_workers == 1 else f"gateway ({gateway_workers} processes)",
-            "hypereyes_gateway",
-            ports.gateway,
-            "/readyz",
-            "--gateway-port",
-            env=(("GATEWAY_WORKERS", str(gateway_workers)),),
-        ),
-    ]
-    for service in services:
-        for port, flag in ((service.port, service.port_flag), *service.also):
-            if not port_is_free(host, port):
-                raise SystemExit(
-                    f"hypereyes up: port {port} on {host} is taken; stop what uses it "
-                    f"or choose another with {flag}"
-                )
+    `gateway_workers` gateway processes on `ports.gateway`, all started at once."""
+    _check_ports(_spec(host, ports, "", workers, gateway_workers), ports)
     with _redis(os.environ.get("REDIS_URL")) as redis_url:
-        children: list[Process] = []
+        spec = _spec(host, ports, redis_url, workers, gateway_workers)
+        key = None if os.environ.get("HYPEREYES_API_KEYS") else dev_key()
+        if key is not None:
+            digest = hashlib.sha256(key.encode()).hexdigest()
+            spec = dataclasses.replace(spec, common={**spec.common, "HYPEREYES_API_KEYS": digest})
+            print(f"development API key: {key} (kept in {DEV_KEY_FILE})", flush=True)
+        services = spec.services()
         try:
-            search_url = f"http://{host}:{search_port}"
-            env = {
-                "REDIS_URL": redis_url,
-                "POLICY_URL": policy_url,
-                "SEARCH_URL": search_url,
-                # One token for this stack's services: what they send each other.
-                "HYPEREYES_SERVICE_TOKEN": os.environ.get("HYPEREYES_SERVICE_TOKEN")
-                or secrets.token_urlsafe(32),
-            }
-            key = None if os.environ.get("HYPEREYES_API_KEYS") else dev_key()
-            if key is not None:
-                env["HYPEREYES_API_KEYS"] = hashlib.sha256(key.encode()).hexdigest()
-                print(f"development API key: {key} (kept in {DEV_KEY_FILE})", flush=True)
-            for service in services:
-                children.append(_start(service, host, env))
-            gateway_url = f"http://{host}:{ports.gateway}"
+            children = start(services, timeout_s=60)
+        except (RuntimeError, TimeoutError) as exc:
+            raise SystemExit(f"hypereyes up: the stack did not start: {exc}") from None
+        try:
+            for service, child in zip(services, children, strict=True):
+                label = _label(service, gateway_workers)
+                print(f"{label}: {service.url} (log: {child.log_path})", flush=True)
+            gateway_url = spec.gateways[0].url
             viewer = "the development API key" if key else "an API key"
             print(f"run viewer: {gateway_url}/ (enter {viewer} there once)", flush=True)
             print(f"{_examples(gateway_url, key)}\nCtrl-C stops everything.", flush=True)
@@ -210,8 +185,7 @@ def up(host: str, ports: Ports, *, workers: int = 1, gateway_workers: int = 1) -
                 raise SystemExit(1)
             print("stopping…")
         finally:
-            for child in children:
-                child.stop()
+            stop_all(children)
 
 
 def _wait_for_signal(children: list[Process]) -> bool:

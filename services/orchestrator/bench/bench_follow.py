@@ -24,7 +24,7 @@ from typing import Any
 
 from redis.asyncio import BlockingConnectionPool, Redis
 
-from hypereyes_cli.supervisor import redis_server
+from hypereyes_harness.supervisor import redis_server
 from hypereyes_orchestrator import events
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.follow import EventHub

@@ -47,16 +47,16 @@ import httpx
 from PIL import Image, ImageDraw
 from redis.asyncio import BlockingConnectionPool, Redis
 
-from harness.procs import (
+from hypereyes.images import encode_jpeg
+from hypereyes_gateway.auth import digest
+from hypereyes_harness.procs import (
     start_fake_serpapi,
     start_gateway,
     start_policy_sim,
     start_search_adapter,
     start_worker,
 )
-from hypereyes.images import encode_jpeg
-from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
-from hypereyes_gateway.auth import digest
+from hypereyes_harness.supervisor import Process, cpu_seconds, redis_server
 from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.client import OrchestratorClient
 

@@ -25,8 +25,8 @@ import time
 import aiohttp
 import httpx
 
-from harness.procs import SERVICE_AUTH, start_fake_serpapi, start_search_adapter
-from hypereyes_cli.supervisor import Process, cpu_seconds, redis_server
+from hypereyes_harness.procs import SERVICE_AUTH, start_fake_serpapi, start_search_adapter
+from hypereyes_harness.supervisor import Process, cpu_seconds, redis_server
 from hypereyes_search.api import SearchRequest
 from hypereyes_search.client import SearchClient, text
 

@@ -23,9 +23,9 @@ from pathlib import Path
 import httpx
 from PIL import Image
 
-from harness.faults import SEARCH_CAP, SERPAPI_FAULTS
-from harness.procs import start_fake_serpapi, start_search_adapter
-from hypereyes_cli.supervisor import Process, RedisServer, free_port
+from hypereyes_harness.faults import SEARCH_CAP, SERPAPI_FAULTS
+from hypereyes_harness.procs import start_fake_serpapi, start_search_adapter
+from hypereyes_harness.supervisor import Process, RedisServer, free_port
 from hypereyes_search.api import Entry
 from hypereyes_search.client import SearchClient, SearchClientError, image_bytes, text
 

@@ -25,10 +25,10 @@ import numpy as np
 from PIL import Image
 
 from demo.mosaics import HERE, MOSAICS
-from harness.stack import Stack, stack
+from hypereyes_harness.stack import Stack, stack
 
 NORMAL, ABUSIVE = 1, 0
-"""The keys of `harness.stack` each plays."""
+"""The keys of `hypereyes_harness.stack` each plays."""
 STORED_MB = 40
 """The abusive key's budget of bytes stored in the scenario."""
 HALF_OPEN = 200

@@ -8,15 +8,17 @@ import concurrent.futures
 import os
 import secrets
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
 
 from hypereyes.service_token import bearer, outgoing
-from hypereyes_cli.supervisor import Process, free_port, free_ports, stop_all
+from hypereyes_harness.supervisor import Process, free_port, free_ports, stop_all
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]
+"""The repository: the services run from it (the demo corpus), the fakes are in it."""
 SERVICE_TOKEN = os.environ.setdefault("HYPEREYES_SERVICE_TOKEN", secrets.token_urlsafe(32))
 SERVICE_AUTH = bearer(outgoing(SERVICE_TOKEN))
 """What a test's own HTTP client sends to an internal API."""
@@ -49,6 +51,45 @@ def start_fake_judge() -> tuple[Process, str]:
     return proc, url
 
 
+@dataclass(frozen=True)
+class Service:
+    """One process of a service as it is started: `python -m module --host H --port P`,
+    its settings in `env`, healthy once `ready` answers 200."""
+
+    kind: str
+    """Its compose name (`orchestrator`), which its Prometheus job carries."""
+    module: str
+    ready: str
+    port: int
+    env: Mapping[str, str] = field(default_factory=dict)
+    host: str = "127.0.0.1"
+    also: tuple[tuple[int, str], ...] = ()
+    """Further ports it listens on, and what each is (its `SEARCH_PUBLIC_PORT`)."""
+    replica: int | None = None
+    """Its number among several (from 1), or None if it runs alone."""
+
+    @property
+    def name(self) -> str:
+        """What its process and log are called: `orchestrator`, `orchestrator-2`."""
+        return self.kind if self.replica is None else f"{self.kind}-{self.replica}"
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def start(self, log_dir: Path | None = None, timeout_s: float = 30.0) -> Process:
+        """Started and healthy; its log in `log_dir` (default: the system's temporary
+        folder). If it is not healthy in `timeout_s` it is stopped, not left running."""
+        argv = [sys.executable, "-m", self.module, "--host", self.host, "--port", str(self.port)]
+        proc = Process(self.name, argv, env=dict(self.env), cwd=ROOT, log_dir=log_dir)
+        try:
+            proc.wait_healthy(f"{self.url}{self.ready}", timeout_s=timeout_s)
+        except (TimeoutError, RuntimeError):
+            proc.stop()
+            raise
+        return proc
+
+
 def start_service(
     name: str,
     module: str,
@@ -57,18 +98,9 @@ def start_service(
     port: int | None = None,
     log_dir: Path | None = None,
 ) -> tuple[Process, str]:
-    """`python -m module --port P` as a child process, once `ready` answers 200; its log
-    in `log_dir` (default: the system's temporary folder)."""
-    port = port or free_port()
-    argv = [sys.executable, "-m", module, "--port", str(port)]
-    proc = Process(name, argv, env=env, cwd=ROOT, log_dir=log_dir)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        proc.wait_healthy(f"{url}{ready}")
-    except (TimeoutError, RuntimeError):
-        proc.stop()  # not left running behind a failed test
-        raise
-    return proc, url
+    """One service as a child process, on `port` (default: a free one), once healthy."""
+    service = Service(name, module, ready, port or free_port(), env)
+    return service.start(log_dir), service.url
 
 
 def start_search_adapter(
