@@ -335,15 +335,21 @@ async def test_a_worker_that_lost_its_run_stops_and_the_run_is_finished_once(
     await turns_done(client, run_id, 1)
     # As if the worker had stalled past the visibility timeout and another had taken over.
     await redis_async.hset(run_key(run_id), "owner", "another-worker")
-    # It notices at its next renewal and stops; the run, renewed by nobody, is reclaimed
-    # after the timeout (by this same worker) and resumed from its checkpoint.
+    # It notices at its next renewal, or at its next write if that comes first, and stops;
+    # the run, renewed by nobody, is reclaimed after the timeout (by this same worker) and
+    # resumed from its checkpoint.
     result = await client.wait(run_id)
     assert result.status == "completed" and [t.raw for t in result.trajectory] == TURNS
     assert (await client.get(run_id)).attempts == 2
     metrics = httpx.get(f"{url}/metrics").text
     assert "hypereyes_runs_abandoned_total 1.0" in metrics
     assert "hypereyes_runs_reclaimed_total 1.0" in metrics
-    assert 'hypereyes_worker_fenced_writes_total{write="renew"} 1.0' in metrics
+    fenced = [
+        float(line.rpartition(" ")[2])
+        for line in metrics.splitlines()
+        if line.startswith("hypereyes_worker_fenced_writes_total{")
+    ]
+    assert sum(fenced) == 1.0, fenced  # which write found it out is a matter of timing
 
 
 def script_sim(processes: Processes, ttft_ms: int, runs: dict[str, list[str]], folder: Path) -> str:
@@ -406,7 +412,12 @@ async def test_a_paused_workers_runs_go_on_and_its_pauses_count_against_no_run(
     for url in (first_url, second_url):
         metrics = httpx.get(f"{url}/metrics").text
         assert "hypereyes_runs_reclaimed_total 1.0" in metrics
-        assert 'hypereyes_worker_fenced_writes_total{write="renew"} 1.0' in metrics
+        fenced = [
+            float(line.rpartition(" ")[2])
+            for line in metrics.splitlines()
+            if line.startswith("hypereyes_worker_fenced_writes_total{")
+        ]
+    assert sum(fenced) == 1.0, fenced  # which write found it out is a matter of timing
     finished = [e for e in await collect(client, run_id) if isinstance(e.data, RunFinished)]
     assert len(finished) == 1
 

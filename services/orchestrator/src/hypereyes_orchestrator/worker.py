@@ -19,6 +19,7 @@ hands the rest back so another worker resumes them at once.
 
 import asyncio
 import contextlib
+import enum
 import functools
 import logging
 import os
@@ -46,21 +47,33 @@ from hypereyes_orchestrator.store import STREAM, Delivery, RunStore, Started
 log = logging.getLogger(__name__)
 
 
+class Phase(enum.Enum):
+    """Where a run this worker holds is. Every run starts `DELIVERED`; then
+
+    - `DELIVERED → WAITING_ALONE`: taken over on its last strike, it waits (its entry kept
+      each tick, so no other worker reclaims it) until it can run alone;
+    - `DELIVERED | WAITING_ALONE → RUNNING`: started: owned in Redis, renewed each tick;
+    - `→ ENDING`: being finished, or handed back: no longer renewed, and its loss no longer
+      a take-over;
+    - `→ LOST`: another worker owns it now (a renewal, a write or the finish found so):
+      stopped here at once, its strike refunded if this worker was alive all along."""
+
+    DELIVERED = enum.auto()
+    WAITING_ALONE = enum.auto()
+    RUNNING = enum.auto()
+    ENDING = enum.auto()
+    LOST = enum.auto()
+
+
 @dataclass
 class _Active:
     run_id: str
     entry: str
-    task: asyncio.Task[None] | None = None
-    cancel: asyncio.Event = field(default_factory=asyncio.Event)
-    started: bool = False
-    """Owned in Redis: only then is it renewed."""
     reclaimed: bool = False
     """Taken from a worker that stopped renewing it: perhaps on its last strike."""
-    alone: bool = False
-    """On its last strike: held until it can run alone, then run alone."""
-    lost: bool = False
-    ending: bool = False
-    """Being finished or handed back: no longer renewed, its loss no longer a take-over."""
+    phase: Phase = Phase.DELIVERED
+    task: asyncio.Task[None] | None = None
+    cancel: asyncio.Event = field(default_factory=asyncio.Event)
 
 
 class Worker:
@@ -120,7 +133,8 @@ class Worker:
     def _taking(self) -> int:
         """How many more runs this worker takes: none while a run waits to run alone, or
         runs alone."""
-        if any(a.alone for a in self._active.values()):
+        phases = (a.phase for a in self._active.values())
+        if self._running_alone is not None or Phase.WAITING_ALONE in phases:
             return 0
         return self._settings.ORCH_CONCURRENCY - len(self._active)
 
@@ -162,7 +176,7 @@ class Worker:
         try:
             await self._run(active)
         except RunAbandoned as exc:
-            if active.lost:
+            if active.phase is Phase.LOST:
                 await self._abandon(active)
             else:  # Redis failed under it
                 self._left[active.run_id] = active.entry
@@ -176,7 +190,7 @@ class Worker:
             )
             await self._release(active, failed=True)
         except asyncio.CancelledError:
-            if not active.lost:  # shutting down: hand it over, then let the cancel through
+            if active.phase is not Phase.LOST:  # shutting down: hand it over, then cancel
                 await self._release(active)
                 raise
             await self._abandon(active)
@@ -214,11 +228,12 @@ class Worker:
         def turn() -> bool:
             if self._running_alone is not None:
                 return False
-            first = next(a for a in self._active.values() if a.alone)
-            return first is active and all(a.alone for a in self._active.values())
+            phases = [a.phase for a in self._active.values()]
+            first = next(a for a in self._active.values() if a.phase is Phase.WAITING_ALONE)
+            return first is active and all(p is Phase.WAITING_ALONE for p in phases)
 
         async with self._changed:
-            active.alone = True
+            active.phase = Phase.WAITING_ALONE
             self._changed.notify_all()
             await self._changed.wait_for(turn)
             self._running_alone = active
@@ -231,7 +246,7 @@ class Worker:
         if started is None:  # finished (say, cancelled while queued), expired, or queued twice
             await self._store.drop(active.entry)
             return
-        active.started = True
+        active.phase = Phase.RUNNING
         if started.taken_over:
             metrics.RECLAIMED.inc()
         hooks = _Hooks(
@@ -292,9 +307,11 @@ class Worker:
         await self._finish(active, state, result)
 
     async def _finish(self, active: _Active, state: RunState | None, result: RunResult) -> None:
-        active.ending = True
+        if active.phase is Phase.LOST:  # a renewal found it taken over: its finish is fenced
+            raise RunAbandoned("another worker took the run over")
+        active.phase = Phase.ENDING
         if not await self._store.finish(active.run_id, self.name, active.entry, result, state):
-            active.lost = True
+            active.phase = Phase.LOST
             metrics.FENCED.labels("finish").inc()
             raise RunAbandoned("another worker took the run over")
 
@@ -304,7 +321,7 @@ class Worker:
         except RedisError as exc:  # the run can't be followed: leave it for another attempt
             raise RunAbandoned(f"Redis failed ({type(exc).__name__})") from exc
         if added is None:
-            active.lost = True
+            active.phase = Phase.LOST
             metrics.FENCED.labels("event").inc()
             raise RunAbandoned("another worker took the run over")
 
@@ -318,15 +335,16 @@ class Worker:
         except RedisError as exc:
             raise RunAbandoned(f"Redis failed ({type(exc).__name__})") from exc
         if claim == "lost":
-            active.lost = True
+            active.phase = Phase.LOST
             metrics.FENCED.labels("checkpoint").inc()
             raise RunAbandoned("another worker took the run over")
         if claim == "cancel":
             active.cancel.set()
 
     async def _release(self, active: _Active, *, failed: bool = False) -> None:
-        active.ending = True
-        if not active.started:  # not started here: its entry, marked idle, goes to the next reclaim
+        started = active.phase not in (Phase.DELIVERED, Phase.WAITING_ALONE)
+        active.phase = Phase.ENDING
+        if not started:  # not started here: its entry, marked idle, goes to the next reclaim
             with contextlib.suppress(RedisError):
                 await self._store.hand_back(self.name, active.entry, idle_ms=self._idle_ms + 1)
             return
@@ -386,21 +404,21 @@ class Worker:
             await self._store.hand_back(self.name, entry, idle_ms=idle_ms)
 
     async def _renew(self) -> None:
-        waiting = [a for a in self._active.values() if a.alone and not a.started]
+        waiting = [a for a in self._active.values() if a.phase is Phase.WAITING_ALONE]
         kept = await self._store.keep(self.name, [a.entry for a in waiting])
         for a in waiting:
             if a.entry not in kept and a.task is not None:  # reclaimed while this worker stalled
-                a.lost = True
+                a.phase = Phase.LOST
                 a.task.cancel()
-        held = [a for a in self._active.values() if a.started and not (a.lost or a.ending)]
+        held = [a for a in self._active.values() if a.phase is Phase.RUNNING]
         if not held:
             return
         claims = await self._store.renew(self.name, [(a.run_id, a.entry) for a in held])
         for a, claim in zip(held, claims, strict=True):
-            if a.ending:  # finished or handed back while this renewal was under way
+            if a.phase is not Phase.RUNNING:  # ended or lost while this renewal was under way
                 continue
             if claim == "lost" and a.task is not None:
-                a.lost = True
+                a.phase = Phase.LOST
                 metrics.FENCED.labels("renew").inc()
                 a.task.cancel()
             elif claim == "cancel":
