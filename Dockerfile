@@ -21,6 +21,7 @@ ENV UV_COMPILE_BYTECODE=1 UV_LINK_MODE=copy UV_PYTHON_DOWNLOADS=never UV_PYTHON=
 WORKDIR /app
 COPY pyproject.toml uv.lock .python-version ./
 # Every workspace member: uv needs them all to resolve the lock; it installs one.
+COPY api api
 COPY cli cli
 COPY eval eval
 COPY gateway gateway

@@ -26,7 +26,7 @@ $(UV):
 # service's import, 0.8-1.3 s compiled; the suite starts about 160 services). uv compiles
 # the installed packages; compileall the workspace's own sources (installed editable),
 # again after each change (it skips what is up to date: a quarter second).
-PY_DIRS := cli demo eval gateway harness loadtests services tests tool-adapters
+PY_DIRS := api cli demo eval gateway harness loadtests services tests tool-adapters
 env: $(UV)
 	$(UV) sync --frozen --quiet --compile-bytecode
 	.venv/bin/python -m compileall -q -j0 $(PY_DIRS)

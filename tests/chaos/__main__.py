@@ -18,8 +18,8 @@ from pathlib import Path
 import httpx
 
 from hypereyes.redis_client import RedisClient
+from hypereyes_api.runs import FINAL_STATUSES
 from hypereyes_harness.faults import SEARCH_CAP
-from hypereyes_orchestrator.api import FINAL_STATUSES
 from hypereyes_orchestrator.store import RunStore
 from hypereyes_policy_sim import requestlog
 from tests.chaos.checker import Report, check, read_runs, run_ids

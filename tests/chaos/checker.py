@@ -13,8 +13,8 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
 from hypereyes.redis_client import RedisClient
+from hypereyes_api.runs import RunInfo
 from hypereyes_harness.faults import SEARCH_CAP
-from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.store import SUBMIT_INTERRUPTED, RunStore, events_key, run_id_of
 from hypereyes_policy_sim.requestlog import Answered, digest
 from tests.chaos.driver import TAG, Attempt, Client

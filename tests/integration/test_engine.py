@@ -21,9 +21,9 @@ import httpx
 import pytest
 
 from demo.mosaics import HERE, MOSAICS, Mosaic
+from hypereyes_api import events
+from hypereyes_api.runs import RunOptions
 from hypereyes_harness.supervisor import free_port
-from hypereyes_orchestrator import events
-from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.engine import RunAbandoned, RunHooks
 from tests.conftest import AdapterFactory
 from tests.integration.conftest import EngineFactory, SimFactory

@@ -6,7 +6,7 @@ import json
 from typing import get_args
 
 from demo.mosaics import HERE, MOSAICS
-from hypereyes_orchestrator import events
+from hypereyes_api import events
 from hypereyes_orchestrator.engine import RunHooks
 from tests.integration.conftest import EngineFactory, SimFactory
 

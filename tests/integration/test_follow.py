@@ -11,8 +11,8 @@ import redis
 from prometheus_client import REGISTRY
 from redis.asyncio import BlockingConnectionPool, Redis
 
-from hypereyes_orchestrator import events
-from hypereyes_orchestrator.api import RunResult
+from hypereyes_api import events
+from hypereyes_api.runs import RunResult
 from hypereyes_orchestrator.follow import EventHub, TooSlow
 from hypereyes_orchestrator.store import RunStore, live_channel, run_key
 from tests.waits import eventually

@@ -15,10 +15,10 @@ from redis.asyncio import Redis
 
 from demo.mosaics import HERE, MOSAICS
 from hypereyes.stored import BYTES_KEY
+from hypereyes_api.events import ToolFinished
 from hypereyes_harness.procs import ROOT
 from hypereyes_harness.stack import Stack, stack
 from hypereyes_orchestrator.client import OrchestratorClient
-from hypereyes_orchestrator.events import ToolFinished
 
 MOSAIC = MOSAICS[0]
 MISSED = "replay mode: this search is not in the cache"

@@ -17,15 +17,15 @@ from jsonschema import Draft202012Validator  # type: ignore[import-untyped]  # n
 from redis.exceptions import ConnectionError as RedisConnectionError
 
 from demo.mosaics import HERE, MOSAICS
+from hypereyes_api.events import RunEvent
+from hypereyes_api.runs import RunInfo
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openai import responses_router
 from hypereyes_gateway.openai import router as chat_router
 from hypereyes_gateway.openai.completion import RunCompletion
 from hypereyes_gateway.routes import runs
 from hypereyes_harness.stack import Stack, stack
-from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
-from hypereyes_orchestrator.events import RunEvent
 from tests.waits import eventually
 
 MOSAIC = MOSAICS[0]  # two people: two regions, then two queries, then the answer

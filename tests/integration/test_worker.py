@@ -22,11 +22,7 @@ from redis.asyncio import Redis
 from demo.mosaics import HERE, MOSAICS
 from hypereyes.images import content_hash
 from hypereyes.imagestore import ImageStore
-from hypereyes_harness.procs import Processes, start_policy_sim, start_worker
-from hypereyes_harness.supervisor import Process, RedisServer
-from hypereyes_orchestrator.api import RunRequest
-from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
-from hypereyes_orchestrator.events import (
+from hypereyes_api.events import (
     EVENT,
     RunError,
     RunEvent,
@@ -36,6 +32,10 @@ from hypereyes_orchestrator.events import (
     ToolStarted,
     TurnStarted,
 )
+from hypereyes_api.runs import RunRequest
+from hypereyes_harness.procs import Processes, start_policy_sim, start_worker
+from hypereyes_harness.supervisor import Process, RedisServer
+from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.export import export_run
 from hypereyes_orchestrator.store import (
     STREAM,

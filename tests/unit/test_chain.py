@@ -3,9 +3,9 @@ context, then its own exchange, and its images."""
 
 import json
 
+from hypereyes_api.runs import RunInfo, RunRequest, RunResult
 from hypereyes_gateway.chain import Earlier, recorded
 from hypereyes_gateway.sessions import MAX_HISTORY
-from hypereyes_orchestrator.api import RunInfo, RunRequest, RunResult
 
 SHAS = ["a" * 64, "b" * 64]
 

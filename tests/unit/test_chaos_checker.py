@@ -3,8 +3,7 @@ one. And its fault schedule: the same seed draws the same schedule."""
 
 import random
 
-from hypereyes_harness.faults import SEARCH_CAP
-from hypereyes_orchestrator.api import (
+from hypereyes_api.runs import (
     Latency,
     RunInfo,
     RunRequest,
@@ -14,6 +13,7 @@ from hypereyes_orchestrator.api import (
     TurnRecord,
     Usage,
 )
+from hypereyes_harness.faults import SEARCH_CAP
 from hypereyes_orchestrator.store import SUBMIT_INTERRUPTED
 from hypereyes_policy_sim.requestlog import Answered, digest
 from tests.chaos.checker import StoredRun, check

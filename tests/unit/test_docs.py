@@ -151,6 +151,7 @@ def test_every_docs_page_is_linked_from_the_readme() -> None:
 
 
 PACKAGES = {
+    "hypereyes_api": ROOT / "api" / "src" / "hypereyes_api",
     "hypereyes_cli": ROOT / "cli" / "src" / "hypereyes_cli",
     "hypereyes_eval": ROOT / "eval" / "src" / "hypereyes_eval",
     "hypereyes_gateway": ROOT / "gateway" / "src" / "hypereyes_gateway",

@@ -2,11 +2,11 @@
 
 import pytest
 
+from hypereyes_api.v1 import LatencyMs, Usage
 from hypereyes_eval.bench import Answer
 from hypereyes_eval.records import Judgement, Record
 from hypereyes_eval.report import compare, markdown
 from hypereyes_eval.scoring import by_category, cas, flips, percentile
-from hypereyes_gateway.api import LatencyMs, Usage
 
 # The paper's Table (tab:CAS): method, then (#Tok (k), #Tool, Acc %, CAS) on BCVL and IMEB.
 PAPER_TABLE = [

@@ -5,8 +5,8 @@ from typing import get_args
 import pytest
 from pydantic import ValidationError
 
-from hypereyes_orchestrator import events
-from hypereyes_orchestrator.api import Latency, RunResult, RunSummary, Usage
+from hypereyes_api import events
+from hypereyes_api.runs import Latency, RunResult, RunSummary, Usage
 from hypereyes_search.api import SearchItem
 
 SAMPLES: list[events.Event] = [

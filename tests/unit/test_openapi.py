@@ -9,12 +9,12 @@ from typing import Any, get_args
 import pytest
 from openapi_spec_validator import validate
 
-from hypereyes_gateway.api import AskResponse
+from hypereyes_api.events import EVENT_MODELS, EventType
+from hypereyes_api.v1 import AskResponse
 from hypereyes_gateway.app import create_app
 from hypereyes_gateway.auth import digest
 from hypereyes_gateway.errors import OPENAI_PATHS
 from hypereyes_gateway.settings import GatewaySettings
-from hypereyes_orchestrator.events import EVENT_MODELS, EventType
 from tests.integration.test_gateway_bad_input import CASES, Req
 
 COMPONENTS = "#/components/schemas/"

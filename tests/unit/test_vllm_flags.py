@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from hypereyes.images import DEFAULT_MAX_VISUAL_TOKENS, QWEN3_VL_PIXELS_PER_TOKEN_SIDE
-from hypereyes_orchestrator.api import RunOptions
+from hypereyes_api.runs import RunOptions
 
 pytestmark = pytest.mark.procs  # deploy/vllm/serve.sh, run against a stand-in vllm
 

@@ -19,10 +19,10 @@ import pytest
 
 from demo.mosaics import HERE, MOSAICS
 from hypereyes.protocol.observations import PROFILES
+from hypereyes_api.runs import RunOptions, RunResult
 from hypereyes_harness.procs import SERVICE_AUTH, SERVICE_TOKEN, start_search_adapter
 from hypereyes_harness.stack import stack
 from hypereyes_harness.supervisor import Process, free_port, wait_until
-from hypereyes_orchestrator.api import RunOptions, RunResult
 from hypereyes_orchestrator.engine import Engine
 from hypereyes_orchestrator.policy import PolicyClient
 from hypereyes_orchestrator.settings import OrchestratorSettings

@@ -17,8 +17,7 @@ import httpx
 from pydantic import ValidationError
 
 from hypereyes.errors import error_message
-from hypereyes_cli.up import DEV_KEY_FILE
-from hypereyes_orchestrator.events import (
+from hypereyes_api.events import (
     EVENT,
     Event,
     ModelOutput,
@@ -26,6 +25,7 @@ from hypereyes_orchestrator.events import (
     ToolFinished,
     ToolStarted,
 )
+from hypereyes_cli.up import DEV_KEY_FILE
 
 
 class AskError(Exception):

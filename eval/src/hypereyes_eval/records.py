@@ -15,9 +15,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field, ValidationError
 
+from hypereyes_api.runs import TurnRecord
+from hypereyes_api.v1 import LatencyMs, RunStatus, Usage
 from hypereyes_eval.bench import Answer
-from hypereyes_gateway.api import LatencyMs, RunStatus, Usage
-from hypereyes_orchestrator.api import TurnRecord
 
 ErrorKind = Literal["image", "refused", "timeout", "unreachable", "server"]
 TRANSIENT: frozenset[ErrorKind] = frozenset({"timeout", "unreachable", "server"})

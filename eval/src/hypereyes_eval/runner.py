@@ -19,11 +19,11 @@ import httpx
 from pydantic import ValidationError
 
 from hypereyes.errors import error_message
+from hypereyes_api.v1 import AskOptions, AskRequest, AskResponse, ImageInput
 from hypereyes_eval import records
 from hypereyes_eval.bench import Bench, Item
 from hypereyes_eval.judges import Judge, JudgeUnavailable
 from hypereyes_eval.records import ErrorKind, Judgement, Record
-from hypereyes_gateway.api import AskOptions, AskRequest, AskResponse, ImageInput
 from hypereyes_search.api import CacheControl
 
 BudgetName = Literal["paper-eval", "training"]

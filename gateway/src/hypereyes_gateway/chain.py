@@ -17,8 +17,8 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from hypereyes_api.runs import RunInfo
 from hypereyes_gateway.sessions import MAX_HISTORY
-from hypereyes_orchestrator.api import RunInfo
 
 CONTEXT, ASKED = "context", "asked"
 

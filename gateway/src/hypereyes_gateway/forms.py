@@ -9,7 +9,7 @@ from pydantic_core import from_json
 from starlette.datastructures import FormData, UploadFile
 
 from hypereyes.errors import describe_location
-from hypereyes_gateway.api import AskRequest
+from hypereyes_api.v1 import AskRequest
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import ImageSource
 from hypereyes_gateway.openapi import inline_schema

@@ -24,8 +24,10 @@ from hypereyes.imagestore import ImageStore
 from hypereyes.protocol.prompts import follow_up, with_images
 from hypereyes.redis_client import RedisClient
 from hypereyes.stored import Taken
+from hypereyes_api.events import RunEvent
+from hypereyes_api.runs import RunInfo, RunOptions
+from hypereyes_api.v1 import ImageInput
 from hypereyes_gateway import metrics
-from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.chain import Earlier, recorded
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.inputs import CheckedImage, Inputs
@@ -33,7 +35,6 @@ from hypereyes_gateway.limits import Decision, Limits
 from hypereyes_gateway.recent import RecentRuns
 from hypereyes_gateway.sessions import Session, Sessions
 from hypereyes_gateway.settings import GatewaySettings
-from hypereyes_orchestrator.api import RunInfo, RunOptions
 from hypereyes_orchestrator.client import (
     Backlog,
     ImageNotFound,
@@ -42,7 +43,6 @@ from hypereyes_orchestrator.client import (
     RunImage,
     RunNotFound,
 )
-from hypereyes_orchestrator.events import RunEvent
 
 ImageSource = ImageInput | tuple[str, bytes]
 """A JSON image, or an uploaded file's (name, bytes)."""

@@ -22,8 +22,8 @@ from hypereyes.images import (
 )
 from hypereyes.protocol.actions import clean_text
 from hypereyes.protocol.prompts import follow_up
+from hypereyes_api.v1 import ImageInput
 from hypereyes_gateway import metrics
-from hypereyes_gateway.api import ImageInput
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.fetch import FetchError, ImageFetcher
 from hypereyes_gateway.settings import GatewaySettings

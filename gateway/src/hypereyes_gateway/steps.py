@@ -1,7 +1,7 @@
 """A run's events as the lines a person reads: each round's reasoning, what it searched,
 what came back. The OpenAI-compatible API streams them as `reasoning_content`."""
 
-from hypereyes_orchestrator.events import (
+from hypereyes_api.events import (
     ModelOutput,
     RunEvent,
     RunStarted,

@@ -24,9 +24,9 @@ from typing import Any
 
 from redis.asyncio import BlockingConnectionPool, Redis
 
+from hypereyes_api import events
+from hypereyes_api.runs import RunResult
 from hypereyes_harness.supervisor import redis_server
-from hypereyes_orchestrator import events
-from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.follow import EventHub
 from hypereyes_orchestrator.store import EMIT, RunStore, events_key, run_key
 

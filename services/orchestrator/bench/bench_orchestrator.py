@@ -48,6 +48,7 @@ from PIL import Image, ImageDraw
 from redis.asyncio import BlockingConnectionPool, Redis
 
 from hypereyes.images import encode_jpeg
+from hypereyes_api.runs import RunResult
 from hypereyes_gateway.auth import digest
 from hypereyes_harness.procs import (
     start_fake_serpapi,
@@ -57,7 +58,6 @@ from hypereyes_harness.procs import (
     start_worker,
 )
 from hypereyes_harness.supervisor import Process, cpu_seconds, redis_server
-from hypereyes_orchestrator.api import RunResult
 from hypereyes_orchestrator.client import OrchestratorClient
 
 LEFT = [[0, 0, 0.5, 0.5], [0.5, 0, 1, 0.5], [0, 0.5, 0.5, 1], [0.5, 0.5, 1, 1]]

@@ -12,10 +12,10 @@ from hypereyes.openai_chat import (
     Delta,
     now,
 )
+from hypereyes_api.runs import RunInfo, RunResult
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.openai.protocol import ChatRun, Chunk, Completion
 from hypereyes_gateway.openai.served import run_summary
-from hypereyes_orchestrator.api import RunInfo, RunResult
 
 CHARS_PER_TOKEN = 4
 """`max_tokens` caps the answer at about this many characters per token."""

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hypereyes.protocol.prompts import with_images
-from hypereyes_gateway.api import ImageInput
+from hypereyes_api.v1 import ImageInput
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.openai.protocol import RequestMessage
 

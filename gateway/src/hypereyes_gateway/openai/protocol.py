@@ -22,7 +22,7 @@ from hypereyes.openai_chat import (
     ChatMessage,
     omitted,
 )
-from hypereyes_orchestrator.api import RunStatus
+from hypereyes_api.runs import RunStatus
 
 
 def off(value: Any) -> bool:

@@ -12,6 +12,7 @@ The search steps are one `reasoning` item, a summary part per step; the answer i
 from dataclasses import dataclass
 from typing import Any
 
+from hypereyes_api.runs import RunInfo, RunResult
 from hypereyes_gateway import sse
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.openai.completion import CHARS_PER_TOKEN
@@ -30,7 +31,6 @@ from hypereyes_gateway.openai.responses_protocol import (
     SummaryText,
 )
 from hypereyes_gateway.openai.served import run_summary
-from hypereyes_orchestrator.api import RunInfo, RunResult
 
 STATUSES: dict[str, ResponseStatus] = {
     "queued": "queued",

@@ -14,6 +14,8 @@ from fastapi.sse import EventSourceResponse
 from pydantic import BaseModel
 from redis.exceptions import RedisError
 
+from hypereyes_api.events import RunStarted
+from hypereyes_api.runs import RunInfo
 from hypereyes_gateway import sse, steps
 from hypereyes_gateway.chain import Earlier
 from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId
@@ -30,9 +32,7 @@ from hypereyes_gateway.openai.served import (
     step_texts,
 )
 from hypereyes_gateway.openapi import RESPONSE_STREAM, event_stream, openai_errors
-from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
-from hypereyes_orchestrator.events import RunStarted
 
 router = APIRouter(prefix="/v1/responses", tags=["OpenAI"], strict_content_type=False)
 FINAL_EVENTS = {

@@ -10,6 +10,7 @@ from fastapi.sse import EventSourceResponse
 from redis.exceptions import RedisError
 
 from hypereyes.openai_chat import Delta, ModelCard, ModelList, OpenAIError, OpenAIErrorResponse
+from hypereyes_api.runs import RunInfo
 from hypereyes_gateway import sse, steps
 from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId, api_key
 from hypereyes_gateway.errors import ApiError
@@ -25,7 +26,6 @@ from hypereyes_gateway.openai.served import (
     step_texts,
 )
 from hypereyes_gateway.openapi import CHAT_STREAM, event_stream, openai_errors
-from hypereyes_orchestrator.api import RunInfo
 from hypereyes_orchestrator.client import TooSlow
 
 # A body without a Content-Type is read as JSON, as it always was here (the SDK sends one).

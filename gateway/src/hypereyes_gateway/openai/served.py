@@ -4,11 +4,11 @@ header (and the debug log), and a stream cut off says how to read the run on."""
 
 import logging
 
+from hypereyes_api.runs import RunOptions, RunResult
 from hypereyes_gateway import steps
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openai.protocol import ChatRun
-from hypereyes_orchestrator.api import RunOptions, RunResult
 from hypereyes_orchestrator.client import TooSlow
 
 log = logging.getLogger(__name__)

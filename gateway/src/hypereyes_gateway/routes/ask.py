@@ -6,14 +6,14 @@ from collections.abc import AsyncIterator
 from fastapi import APIRouter, Request, Response
 from fastapi.sse import EventSourceResponse
 
+from hypereyes_api.runs import RunInfo, RunOptions
+from hypereyes_api.v1 import AskOptions, AskResponse
 from hypereyes_gateway import forms, sse
-from hypereyes_gateway.api import AskOptions, AskResponse
 from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway, Submitted
 from hypereyes_gateway.openapi import errors, run_event_stream
 from hypereyes_gateway.routes.runs import stream
-from hypereyes_orchestrator.api import RunInfo, RunOptions
 
 router = APIRouter(tags=["ask"])
 

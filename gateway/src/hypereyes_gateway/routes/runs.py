@@ -10,14 +10,14 @@ from fastapi.sse import EventSourceResponse
 from redis.exceptions import RedisError
 
 from hypereyes.errors import CLIENT_CLOSED
+from hypereyes_api.events import EventId, RunFinished
+from hypereyes_api.v1 import AskResponse, RunList, RunListItem
 from hypereyes_gateway import metrics, sse
-from hypereyes_gateway.api import AskResponse, RunList, RunListItem
 from hypereyes_gateway.deps import GatewayDep, KeyId
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.openapi import errors, run_event_stream
 from hypereyes_orchestrator.client import RunImage, TooSlow
-from hypereyes_orchestrator.events import EventId, RunFinished
 
 router = APIRouter(prefix="/v1/runs", tags=["runs"])
 LISTED_CHARS = 300

@@ -19,10 +19,10 @@ from redis.exceptions import RedisError
 
 from hypereyes.redis_client import create_redis
 from hypereyes.telemetry import setup_logging
-from hypereyes_orchestrator.api import RunOptions, RunResult
+from hypereyes_api.events import Event
+from hypereyes_api.runs import RunOptions, RunResult
 from hypereyes_orchestrator.client import OrchestratorClient, RunNotFound
 from hypereyes_orchestrator.engine import Engine
-from hypereyes_orchestrator.events import Event
 from hypereyes_orchestrator.export import ExportError, export_run, sft_record
 from hypereyes_orchestrator.policy import PolicyClient
 from hypereyes_orchestrator.settings import OrchestratorSettings

@@ -7,7 +7,7 @@ keys themselves.
     client = OrchestratorClient(redis)
     run_id = await client.submit("Who is this?", [jpeg_bytes])
     async for event in client.events(run_id):
-        print(event.type, event.data)  # a typed event (`hypereyes_orchestrator.events`)
+        print(event.type, event.data)  # a typed event (`hypereyes_api.events`)
     info = await client.get(run_id)  # info.result.answer
 """
 
@@ -18,8 +18,8 @@ from opentelemetry import propagate
 
 from hypereyes.imagestore import ImageStore
 from hypereyes.redis_client import RedisClient
-from hypereyes_orchestrator.api import RunInfo, RunOptions, RunRequest, RunResult
-from hypereyes_orchestrator.events import RunEvent, is_event_id
+from hypereyes_api.events import RunEvent, is_event_id
+from hypereyes_api.runs import RunInfo, RunOptions, RunRequest, RunResult
 from hypereyes_orchestrator.follow import EventHub, TooSlow
 from hypereyes_orchestrator.images import ImageNotFound, ImagesBusy, Recutter, RunImage, run_image
 from hypereyes_orchestrator.store import (

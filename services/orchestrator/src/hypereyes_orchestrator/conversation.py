@@ -19,7 +19,7 @@ from hypereyes.images import (
     fit_token_budget,
 )
 from hypereyes.protocol.prompts import system_prompt
-from hypereyes_orchestrator.api import TurnRecord
+from hypereyes_api.runs import TurnRecord
 from hypereyes_orchestrator.state import RunState
 
 Parts = dict[str, dict[str, Any]]

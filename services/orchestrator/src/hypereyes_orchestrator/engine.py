@@ -22,8 +22,9 @@ from opentelemetry import trace
 from hypereyes.images import ImageError, content_hash
 from hypereyes.protocol import observations as obs
 from hypereyes.protocol.actions import ToolCall, Turn, parse_turn
-from hypereyes_orchestrator import events, metrics
-from hypereyes_orchestrator.api import Latency, RunOptions, RunResult, RunStatus, TurnRecord
+from hypereyes_api import events
+from hypereyes_api.runs import Latency, RunOptions, RunResult, RunStatus, TurnRecord
+from hypereyes_orchestrator import metrics
 from hypereyes_orchestrator.conversation import Parts, after_turn, conversation, restore
 from hypereyes_orchestrator.policy import Completion, PolicyError, PolicyUnavailable
 from hypereyes_orchestrator.state import RunState

@@ -12,7 +12,7 @@ from typing import Any
 
 from hypereyes.imagestore import ImageStore
 from hypereyes.redis_client import RedisClient
-from hypereyes_orchestrator.api import RunResult
+from hypereyes_api.runs import RunResult
 from hypereyes_orchestrator.conversation import conversation, restore
 from hypereyes_orchestrator.store import RunStore
 

@@ -36,8 +36,8 @@ from redis.asyncio.client import PubSub
 from redis.exceptions import ConnectionError, RedisError
 
 from hypereyes.redis_client import pubsub_node
-from hypereyes_orchestrator.api import FINAL_STATUSES
-from hypereyes_orchestrator.events import RunEvent
+from hypereyes_api.events import RunEvent
+from hypereyes_api.runs import FINAL_STATUSES
 from hypereyes_orchestrator.store import RunNotFound, RunStore, decode_live, live_channel
 
 log = logging.getLogger(__name__)

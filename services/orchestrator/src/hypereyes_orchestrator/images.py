@@ -20,8 +20,8 @@ from prometheus_client import Counter, Gauge
 
 from hypereyes.images import ImageError, crop_box, crop_source, decode_image, encode_png
 from hypereyes.imagestore import ImageStore
-from hypereyes_orchestrator.api import RunInfo
-from hypereyes_orchestrator.events import ToolStarted
+from hypereyes_api.events import ToolStarted
+from hypereyes_api.runs import RunInfo
 from hypereyes_orchestrator.store import RunStore
 
 IMAGE_ID = re.compile(r"^img_(\d{1,4})$")

@@ -22,8 +22,8 @@ from hypereyes.openai_chat import ChatCompletion, OpenAIErrorResponse, Structure
 from hypereyes.protocol.actions import clean_text
 from hypereyes.protocol.constraints import actions, answer_only
 from hypereyes.service_token import bearer
+from hypereyes_api.runs import RunOptions
 from hypereyes_orchestrator import metrics
-from hypereyes_orchestrator.api import RunOptions
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_orchestrator.transcript import Body, Transcript
 

@@ -11,7 +11,7 @@ from PIL import Image
 from pydantic import BaseModel, Field, PrivateAttr
 
 from hypereyes.images import crop_box
-from hypereyes_orchestrator.api import RunOptions, TurnRecord, Usage
+from hypereyes_api.runs import RunOptions, TurnRecord, Usage
 
 
 class Crop(BaseModel):

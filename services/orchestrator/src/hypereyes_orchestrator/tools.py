@@ -18,9 +18,9 @@ from PIL import Image
 from hypereyes.images import ImageError, crop_box, search_thumbnail
 from hypereyes.protocol import observations as obs
 from hypereyes.protocol.actions import ToolCall
-from hypereyes_orchestrator.api import SearchRecord, ToolRecord
+from hypereyes_api.events import Region, SearchOutcome, ToolStarted
+from hypereyes_api.runs import SearchRecord, ToolRecord
 from hypereyes_orchestrator.conversation import Parts, image_part
-from hypereyes_orchestrator.events import Region, SearchOutcome, ToolStarted
 from hypereyes_orchestrator.state import Crop, ImageRegistry
 from hypereyes_search.api import CacheControl, Entry, EntryResult
 from hypereyes_search.client import SearchClient, SearchClientError, image_bytes, text

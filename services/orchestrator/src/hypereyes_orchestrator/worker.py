@@ -37,8 +37,9 @@ from redis.exceptions import RedisError, ResponseError
 from hypereyes.images import release_memory
 from hypereyes.imagestore import ImageStore
 from hypereyes.redis_client import RedisClient
-from hypereyes_orchestrator import events, metrics
-from hypereyes_orchestrator.api import RunResult
+from hypereyes_api import events
+from hypereyes_api.runs import RunResult
+from hypereyes_orchestrator import metrics
 from hypereyes_orchestrator.engine import Engine, RunAbandoned, RunHooks, result_of
 from hypereyes_orchestrator.settings import OrchestratorSettings
 from hypereyes_orchestrator.state import RunState

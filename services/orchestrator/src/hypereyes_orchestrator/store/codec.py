@@ -8,8 +8,8 @@ from typing import Any, TypeVar
 from pydantic import ValidationError
 from redis.exceptions import ConnectionError
 
-from hypereyes_orchestrator.api import RunResult
-from hypereyes_orchestrator.events import EVENT, RunEvent, RunFinished
+from hypereyes_api.events import EVENT, RunEvent, RunFinished
+from hypereyes_api.runs import RunResult
 from hypereyes_orchestrator.store.keys import RUN_ID
 from hypereyes_orchestrator.store.replies import Claim, Delivery
 

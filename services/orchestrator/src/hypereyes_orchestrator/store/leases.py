@@ -7,8 +7,8 @@ from typing import Any
 
 from redis.exceptions import ResponseError
 
-from hypereyes_orchestrator.api import RunResult
-from hypereyes_orchestrator.events import Event
+from hypereyes_api.events import Event
+from hypereyes_api.runs import RunResult
 from hypereyes_orchestrator.state import RunState
 from hypereyes_orchestrator.store.base import StoreBase
 from hypereyes_orchestrator.store.codec import claim_of, delivery_of, finished_event, text_of

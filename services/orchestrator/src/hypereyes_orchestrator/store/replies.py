@@ -5,8 +5,8 @@ from typing import Literal, NamedTuple
 
 from pydantic import BaseModel
 
-from hypereyes_orchestrator.api import RunRequest
-from hypereyes_orchestrator.events import RunEvent
+from hypereyes_api.events import RunEvent
+from hypereyes_api.runs import RunRequest
 from hypereyes_orchestrator.state import RunState
 
 

@@ -8,8 +8,8 @@ from typing import Any
 
 from redis.exceptions import RedisError
 
-from hypereyes_orchestrator.api import FINAL_STATUSES, RunInfo, RunRequest, RunResult
-from hypereyes_orchestrator.events import RunEvent
+from hypereyes_api.events import RunEvent
+from hypereyes_api.runs import FINAL_STATUSES, RunInfo, RunRequest, RunResult
 from hypereyes_orchestrator.state import RunState
 from hypereyes_orchestrator.store.base import StoreBase
 from hypereyes_orchestrator.store.codec import (

@@ -4,8 +4,8 @@ from typing import Annotated, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from hypereyes_orchestrator.api import RunInfo, RunResult, TurnRecord
-from hypereyes_orchestrator.api import RunStatus as FinalStatus
+from hypereyes_api.runs import RunInfo, RunResult, TurnRecord
+from hypereyes_api.runs import RunStatus as FinalStatus
 from hypereyes_search.api import CacheControl
 
 RunStatus = Literal["queued", "running"] | FinalStatus

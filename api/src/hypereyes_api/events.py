@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, Field, TypeAdapter
 
-from hypereyes_orchestrator.api import RunSummary
+from hypereyes_api.runs import RunSummary
 from hypereyes_search.api import SearchItem
 
 
