@@ -148,7 +148,7 @@ class StoreFails:
     async def info(self, key_id: str, run_id: str) -> RunInfo:
         raise RedisConnectionError("connection refused")
 
-    def events(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
+    def follow(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
         return self._cut_off()
 
     async def _cut_off(self) -> AsyncIterator[RunEvent]:
@@ -193,7 +193,7 @@ async def test_a_runs_events_as_asked_and_as_followed(
     document.check("events", await read(http, "GET", f"/v1/runs/{run_id}/events"))
     # The store failing under a stream: `stream.error`, its last event.
     for route in ("ask", "events"):
-        stream = runs.stream(FAILING, "key", run_id, "0-0", False, release=False)
+        stream = runs.stream(FAILING, "key", run_id, "0-0", trajectory=False)
         assert document.check(route, await cut_off(stream)) == ["stream.error"]
     assert document.unmet("ask") == [] and document.unmet("events") == []
 

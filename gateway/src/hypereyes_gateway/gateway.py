@@ -24,7 +24,7 @@ from hypereyes.imagestore import ImageStore
 from hypereyes.protocol.prompts import follow_up, with_images
 from hypereyes.redis_client import RedisClient
 from hypereyes.stored import Taken
-from hypereyes_api.events import RunEvent
+from hypereyes_api.events import RunEvent, RunFinished
 from hypereyes_api.runs import RunInfo, RunOptions
 from hypereyes_api.v1 import ImageInput
 from hypereyes_gateway import metrics
@@ -51,6 +51,33 @@ QUEUE_GRACE_S = 120
 more, for its time in the queue."""
 
 
+@dataclass(frozen=True)
+class Surface:
+    """An API a question comes in by: its name (the run's `api`, its metrics' label), what
+    its request calls the question, the images and what the question continues (each
+    error's `param` names them so), and whether the gateway keeps a session for it."""
+
+    name: str
+    question_param: str = "question"
+    image_param: str = "images"
+    session_param: str = "session_id"
+    keeps_session: bool = True
+
+
+ASK = Surface("ask")
+"""`/v1/ask`: a session kept by the gateway (`session_id`)."""
+CHAT = Surface("chat", question_param="messages", image_param="image_url", keeps_session=False)
+"""Chat completions: the context comes in the request's messages; no session is kept."""
+RESPONSES = Surface(
+    "responses",
+    question_param="input",
+    image_param="input_image",
+    session_param="previous_response_id",
+    keeps_session=False,
+)
+"""The Responses API: what a response continues is its chain (`Ask.earlier`)."""
+
+
 @dataclass
 class Ask:
     question: str
@@ -59,12 +86,7 @@ class Ask:
     session_id: str | None = None
     history: Sequence[tuple[str, str]] = ()
     """Earlier exchanges the request itself carries (chat completions' messages)."""
-    api: str = "ask"
-    question_param: str = "question"
-    image_param: str = "images"
-    session_param: str = "session_id"
-    keep_session: bool = True
-    """Chat completions carry their context in the request: no session is kept."""
+    surface: Surface = ASK
     tags: dict[str, str] = field(default_factory=dict)
     """Kept with the run, for the API it came by (a response's `background`, say)."""
     earlier: Earlier | None = None
@@ -109,16 +131,17 @@ class Gateway:
         self._may_record(ask.options)
         ask.options = _owned(ask.options, key_id)
         # What the request itself carries, bounded before it counts against the key.
-        carried = self._inputs.context(ask.history, param=ask.question_param)
-        self._inputs.count(len(ask.images), param=ask.image_param)
+        surface = ask.surface
+        carried = self._inputs.context(ask.history, param=surface.question_param)
+        self._inputs.count(len(ask.images), param=surface.image_param)
         _admit(await self._limits.request(key_id), "rate", "requests per minute")
-        question = self._inputs.question(ask.question, param=ask.question_param)
-        session = await self._session(key_id, ask.session_id, ask.session_param)
-        await self._idle(session, ask.session_param)
+        question = self._inputs.question(ask.question, param=surface.question_param)
+        session = await self._session(key_id, ask.session_id, surface.session_param)
+        await self._idle(session, surface.session_param)
         earlier = ask.earlier or Earlier(session.images, await self._earlier(session))
-        self._inputs.count(len(earlier.images) + len(ask.images), param=ask.image_param)
-        history = self._inputs.context([*earlier.exchanges, *carried], param=ask.session_param)
-        stored = await self._stored(earlier.images, ask.session_param)
+        self._inputs.count(len(earlier.images) + len(ask.images), param=surface.image_param)
+        history = self._inputs.context([*earlier.exchanges, *carried], param=surface.session_param)
+        stored = await self._stored(earlier.images, surface.session_param)
         # The run sees the session's images and the new ones: all within one pixel budget.
         stored_pixels = sum(pixels(data) or 0 for data in stored)
         checked = await self._images_of(
@@ -137,10 +160,10 @@ class Gateway:
         _admit(decision, *_KEY_LIMITS[decision.limit or "runs"])
         await self._store(key_id, run_id, _stored_bytes(question, history, images), ask.options)
         # The question as the client asked it: a follow-up's run asks it with its context.
-        metadata = {**ask.tags, "key": key_id, "api": ask.api, "question": question}
+        metadata = {**ask.tags, "key": key_id, "api": surface.name, "question": question}
         if ask.earlier is not None:  # for whoever continues this run
             metadata |= recorded(history, named, question)
-        if ask.keep_session:
+        if surface.keeps_session:
             metadata["session_id"] = session.id
             # The session names the run before the run exists: a race is refused here,
             # before anything is queued, and a session never loses a question it accepted.
@@ -149,7 +172,7 @@ class Gateway:
             if not await self._sessions.save(session):
                 await self._limits.end_run(key_id, run_id)
                 await self._limits.unstore_run(key_id, run_id)
-                raise _busy(None, ask.session_param)
+                raise _busy(None, surface.session_param)
         try:
             # Listed first: a run whose submit fails is skipped by the list, not lost from it.
             await self._recent.add(key_id, run_id)
@@ -161,7 +184,7 @@ class Gateway:
                 await self._limits.end_run(key_id, run_id)
                 await self._limits.unstore_run(key_id, run_id)
             raise
-        metrics.RUNS.labels(ask.api).inc()
+        metrics.RUNS.labels(surface.name).inc()
         return Submitted(run_id, metadata.get("session_id"))
 
     async def _store(self, key_id: str, run_id: str, nbytes: int, options: RunOptions) -> None:
@@ -234,28 +257,27 @@ class Gateway:
         metrics.RUN_IMAGE.labels(kind).observe(time.perf_counter() - began)
         return found
 
-    async def events(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
+    async def follow(self, key_id: str, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
+        """One of the key's runs' events after `after`, until it ends; every API follows a
+        run through here. The run's slot (and its pixels) is the key's again as soon as a
+        follower sees it end, before its last event is handed on, so that the client's
+        next ask is admitted; a follower that leaves early leaves the run going, its slot
+        freed once it ends (the key's next admission finds it ended)."""
         await self.info(key_id, run_id)
-        async for event in self._followed(run_id, after):
-            yield event
-
-    async def finished(self, key_id: str, run_id: str) -> RunInfo:
-        """Follow a run this key just submitted to its end (the caller bounds the wait)
-        and free its slot."""
-        async for _ in self._followed(run_id):
-            pass
-        await self._limits.end_run(key_id, run_id)
-        return await self.info(key_id, run_id)
-
-    async def _followed(self, run_id: str, after: str = "0-0") -> AsyncIterator[RunEvent]:
         try:
             async for event in self._runs.events(run_id, after):
+                if isinstance(event.data, RunFinished):
+                    with contextlib.suppress(RedisError):  # the next admission frees it
+                        await self._limits.end_run(key_id, run_id)
                 yield event
         except RunNotFound:
             raise _lost(run_id) from None
 
-    async def release(self, key_id: str, run_id: str) -> None:
-        await self._limits.end_run(key_id, run_id)
+    async def finished(self, key_id: str, run_id: str) -> RunInfo:
+        """Follow a run to its end (the caller bounds the wait): what it came to."""
+        async for _ in self.follow(key_id, run_id):
+            pass
+        return await self.info(key_id, run_id)
 
     async def cancel(self, key_id: str, run_id: str) -> RunInfo:
         await self.info(key_id, run_id)
@@ -283,7 +305,7 @@ class Gateway:
         """The request's images, checked one by one within `left` pixels together."""
         images = []
         for number, source in enumerate(ask.images):
-            param = f"{ask.image_param}[{number}]"
+            param = f"{ask.surface.image_param}[{number}]"
             if isinstance(source, tuple):
                 name, data = source
                 checked = await self._inputs.image_bytes(

@@ -5,7 +5,6 @@ true` answers at once with the run queued behind it; `GET /v1/responses/{id}` re
 `previous_response_id` continuing the chain of responses that ends at it (`chain.py`)."""
 
 import asyncio
-import contextlib
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
@@ -20,7 +19,7 @@ from hypereyes_gateway import sse, steps
 from hypereyes_gateway.chain import Earlier
 from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId
 from hypereyes_gateway.errors import ApiError
-from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
+from hypereyes_gateway.gateway import QUEUE_GRACE_S, RESPONSES, Ask, Gateway
 from hypereyes_gateway.openai import responses_protocol as protocol
 from hypereyes_gateway.openai.conversation import conversation
 from hypereyes_gateway.openai.responses import Asked, EventLog, RunResponse, run_id_of
@@ -78,11 +77,7 @@ async def create(
             images=chat.images,
             options=options,
             history=chat.history,
-            api="responses",
-            question_param="input",
-            image_param="input_image",
-            session_param="previous_response_id",
-            keep_session=False,
+            surface=RESPONSES,
             tags=asked.tags(),
             earlier=earlier,
         ),
@@ -97,7 +92,6 @@ async def create(
             found = await step_texts(gateway, key_id, run_id)
     except TimeoutError:
         raise ApiError(504, f"the run has not finished (run {run_id})") from None
-    await gateway.release(key_id, run_id)
     return RunResponse(await gateway.info(key_id, run_id), model).object(found)
 
 
@@ -245,7 +239,7 @@ async def _events(
     view = RunResponse(await gateway.info(key_id, run_id), model)
     yield log("response.created", response=_dump(view.object(status="queued")))
     started, found = False, list[str]()
-    async for event in sse.with_keepalive(gateway.events(key_id, run_id)):
+    async for event in sse.with_keepalive(gateway.follow(key_id, run_id)):
         if isinstance(event, bytes):
             yield event
             continue
@@ -260,8 +254,6 @@ async def _events(
                 yield frame
             found.append(text)
     view = RunResponse(await gateway.info(key_id, run_id), model)
-    with contextlib.suppress(RedisError):  # the key's slot is freed by its next run anyway
-        await gateway.release(key_id, run_id)
     index = 0
     if started:
         yield log("response.output_item.done", output_index=0, item=_dump(view.reasoning(found)))

@@ -14,7 +14,7 @@ from hypereyes_api.runs import RunInfo
 from hypereyes_gateway import sse, steps
 from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId, api_key
 from hypereyes_gateway.errors import ApiError
-from hypereyes_gateway.gateway import QUEUE_GRACE_S, Ask, Gateway
+from hypereyes_gateway.gateway import CHAT, QUEUE_GRACE_S, Ask, Gateway
 from hypereyes_gateway.openai.completion import RunCompletion, finished
 from hypereyes_gateway.openai.conversation import conversation
 from hypereyes_gateway.openai.protocol import ChatRequest, Chunk, Completion
@@ -68,10 +68,7 @@ async def completions(
             images=chat.images,
             options=options,
             history=chat.history,
-            api="chat",
-            question_param="messages",
-            image_param="image_url",
-            keep_session=False,
+            surface=CHAT,
         ),
     )
     run_id = submitted.run_id  # chat completions keep no session
@@ -89,7 +86,6 @@ async def completions(
 
 async def _collect(gateway: Gateway, key_id: str, run_id: str) -> tuple[RunInfo, str]:
     reasoning = await step_texts(gateway, key_id, run_id)
-    await gateway.release(key_id, run_id)
     return await gateway.info(key_id, run_id), "".join(reasoning)
 
 
@@ -99,7 +95,7 @@ async def _stream(
     yield _frame(completion.chunk(Delta(role="assistant", content="")))
     run_id = completion.run_id
     try:
-        async for event in sse.with_keepalive(gateway.events(key_id, run_id)):
+        async for event in sse.with_keepalive(gateway.follow(key_id, run_id)):
             if isinstance(event, bytes):
                 yield event
                 continue
@@ -111,7 +107,6 @@ async def _stream(
         yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
         yield sse.done()
         return
-    await gateway.release(key_id, run_id)
     try:
         result = finished(await gateway.info(key_id, run_id))
     except ApiError as exc:  # the stream has begun: the error is its last event

@@ -56,7 +56,7 @@ def cut_off(run_id: str, exc: Exception) -> str:
 async def step_texts(gateway: Gateway, key_id: str, run_id: str) -> list[str]:
     """Follow the run to its end: its search steps, as a person reads them."""
     found: list[str] = []
-    async for event in gateway.events(key_id, run_id):
+    async for event in gateway.follow(key_id, run_id):
         text = steps.describe(event)
         if text:
             found.append(text)

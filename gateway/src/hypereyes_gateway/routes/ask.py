@@ -50,7 +50,7 @@ async def ask(
     run_id, trajectory = submitted.run_id, body.options.include_trajectory
     headers = {"Location": f"/v1/runs/{run_id}", "X-Run-Id": run_id}
     if body.options.stream or "text/event-stream" in request.headers.get("accept", ""):
-        events = stream(gateway, key_id, run_id, "0-0", trajectory, release=True)
+        events = stream(gateway, key_id, run_id, "0-0", trajectory=trajectory)
         return EventSourceResponse(_queued_then(submitted, events), headers=headers)
     info = await _wait(gateway, key_id, run_id, body.options.timeout_s)
     response.headers.update(headers)

@@ -135,7 +135,7 @@ async def events(
     and the stream closes once the run has ended."""
     await gateway.info(key_id, run_id)
     start = last_event_id or after or "0-0"
-    return EventSourceResponse(stream(gateway, key_id, run_id, start, False, release=False))
+    return EventSourceResponse(stream(gateway, key_id, run_id, start, trajectory=False))
 
 
 @router.post(
@@ -150,13 +150,12 @@ async def cancel(gateway: GatewayDep, key_id: KeyId, run_id: str) -> AskResponse
 
 
 async def stream(
-    gateway: Gateway, key_id: str, run_id: str, after: str, trajectory: bool, *, release: bool
+    gateway: Gateway, key_id: str, run_id: str, after: str, *, trajectory: bool
 ) -> AsyncIterator[bytes]:
-    """The run's events as SSE frames; `release`: free the key's run slot at the end (a
-    client that leaves early keeps it until the run ends and the next admission sees so)."""
+    """The run's events as SSE frames, the last one the run as `/v1/runs/{id}` answers it."""
     metrics.STREAMS.inc()
     try:
-        async for event in sse.with_keepalive(gateway.events(key_id, run_id, after)):
+        async for event in sse.with_keepalive(gateway.follow(key_id, run_id, after)):
             if isinstance(event, bytes):
                 yield event
                 continue
@@ -164,8 +163,6 @@ async def stream(
                 yield sse.frame(event.type, event.data, id=event.id)
                 continue
             # The last event: the run as /v1/runs/{id} answers it (with its id and session).
-            if release:
-                await gateway.release(key_id, run_id)
             info = await gateway.info(key_id, run_id)
             finished = AskResponse.of(info, trajectory=trajectory).model_dump(exclude_none=True)
             yield sse.frame(event.type, finished, id=event.id)
