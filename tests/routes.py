@@ -1,6 +1,6 @@
 """What an app serves, read from its package's source: the route declarations, on the app
-or on its routers (for the checks of the compose file and the Kubernetes manifests, which
-import no app)."""
+or on its routers, and the shared probes (`hypereyes.health`) where it installs them (for
+the checks of the compose file and the Kubernetes manifests, which import no app)."""
 
 import importlib.util
 import re
@@ -13,5 +13,9 @@ def serves(module: str, path: str) -> bool:
     spec = importlib.util.find_spec(module)
     assert spec is not None and spec.origin is not None
     route = re.compile(rf'@(app|router)\.(get|api_route)\("{re.escape(path)}"')
-    package = Path(spec.origin).parent
-    return any(route.search(source.read_text()) for source in package.rglob("*.py"))
+    sources = [source.read_text() for source in Path(spec.origin).parent.rglob("*.py")]
+    if any("health.install(" in source for source in sources):
+        probes = importlib.util.find_spec("hypereyes.health")
+        assert probes is not None and probes.origin is not None
+        sources.append(Path(probes.origin).read_text())
+    return any(route.search(source) for source in sources)

@@ -4,10 +4,14 @@
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from typing import Any
 
 from fastapi import FastAPI
 
+from hypereyes import health
 from hypereyes.body_limit import BodySizeLimit, JsonShape
+from hypereyes.health import NotReady
 from hypereyes.redis_client import create_redis
 from hypereyes.telemetry import mount_metrics
 from hypereyes_gateway import __version__, errors, openapi
@@ -19,7 +23,7 @@ from hypereyes_gateway.inputs import Inputs
 from hypereyes_gateway.openai import responses_router
 from hypereyes_gateway.openai import router as openai
 from hypereyes_gateway.request_metrics import RequestMetrics
-from hypereyes_gateway.routes import ask, health, recordings, runs, viewer
+from hypereyes_gateway.routes import ask, recordings, runs, viewer
 from hypereyes_gateway.settings import GatewaySettings
 from hypereyes_orchestrator.client import OrchestratorClient
 from hypereyes_search.recordings import Recordings
@@ -71,7 +75,23 @@ def create_app(settings: GatewaySettings) -> FastAPI:
     errors.install(app)
     openapi.install(app)
     mount_metrics(app)
-    routers = (ask, runs, recordings, openai, responses_router, health, viewer)
-    for module in routers:
+    for module in (ask, runs, recordings, openai, responses_router, viewer):
         app.include_router(module.router)
+    health.install(app, _Probes(app.state.parts.runs))
     return app
+
+
+@dataclass(frozen=True)
+class _Probes:
+    """Ready: Redis answers and an orchestrator worker is alive (else every ask is a 503)."""
+
+    runs: OrchestratorClient
+
+    def health(self) -> dict[str, Any]:
+        return {}
+
+    async def ready(self) -> dict[str, Any]:
+        workers = await health.redis_answers(self.runs.workers())
+        if not workers:
+            raise NotReady("no orchestrator worker is alive")
+        return {"workers": len(workers)}

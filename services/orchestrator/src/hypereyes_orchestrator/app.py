@@ -5,13 +5,15 @@ import contextlib
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from typing import Any
 
 from fastapi import FastAPI
-from fastapi.responses import JSONResponse
-from redis.exceptions import RedisError
 
-from hypereyes.errors import error_response, install_error_handlers
-from hypereyes.redis_client import create_redis
+from hypereyes import health
+from hypereyes.errors import install_error_handlers
+from hypereyes.health import NotReady
+from hypereyes.redis_client import RedisClient, create_redis
 from hypereyes.telemetry import mount_metrics
 from hypereyes_orchestrator import __version__
 from hypereyes_orchestrator.engine import Engine
@@ -60,19 +62,20 @@ def create_app(settings: OrchestratorSettings) -> FastAPI:
     )
     install_error_handlers(app)
     mount_metrics(app)
-
-    @app.get("/healthz")
-    async def healthz() -> dict[str, str | int]:
-        return {"status": "ok", "worker": worker.name, "active_runs": worker.active}
-
-    @app.get("/readyz")
-    async def readyz() -> JSONResponse:
-        try:
-            await redis.ping()
-        except RedisError as exc:
-            return error_response(503, f"Redis is unreachable ({type(exc).__name__})")
-        if not worker.ready():
-            return error_response(503, "the worker has not renewed its runs lately")
-        return JSONResponse({"status": "ready", "worker": worker.name})
-
+    health.install(app, _Probes(worker, redis))
     return app
+
+
+@dataclass(frozen=True)
+class _Probes:
+    worker: Worker
+    redis: RedisClient
+
+    def health(self) -> dict[str, Any]:
+        return {"worker": self.worker.name, "active_runs": self.worker.active}
+
+    async def ready(self) -> dict[str, Any]:
+        await health.redis_answers(self.redis.ping())
+        if not self.worker.ready():
+            raise NotReady("the worker has not renewed its runs lately")
+        return {"worker": self.worker.name}

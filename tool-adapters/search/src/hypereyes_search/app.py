@@ -9,11 +9,11 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from typing import Any
 
-from fastapi import FastAPI, Response
-from fastapi.responses import JSONResponse
+from fastapi import APIRouter, FastAPI, Request, Response
 from opentelemetry import trace
 from redis.exceptions import RedisError
 
+from hypereyes import health
 from hypereyes.body_limit import BodySizeLimit
 from hypereyes.errors import ErrorResponse, error_response, install_error_handlers
 from hypereyes.imagestore import ImageStore
@@ -105,6 +105,34 @@ def _build(settings: SearchSettings) -> _State:
     return _State(redis, limiter, backend, images, signer, service)
 
 
+router = APIRouter()
+_ERRORS: dict[int | str, dict[str, Any]] = {code: {"model": ErrorResponse} for code in (413, 422)}
+
+
+@router.post("/v1/search", response_model=SearchResponse, responses=_ERRORS)
+async def search(request: Request, body: SearchRequest) -> Response:
+    """Search every entry (text query or image) concurrently; one result per entry."""
+    service: SearchService = request.app.state.search
+    # FastAPI's own server span continues the caller's trace; this one is inside it.
+    with _tracer.start_as_current_span("search.batch"):
+        try:
+            response = await service.search(body)
+        except InvalidEntry as exc:
+            metrics.BATCHES.labels("422").inc()
+            return error_response(422, str(exc), param=exc.param)
+        except RedisError as exc:  # the cache lookup itself failed: nothing can be served
+            metrics.BATCHES.labels("503").inc()
+            log.warning("batch refused: Redis unavailable (%s)", type(exc).__name__)
+            return error_response(
+                503,
+                f"the adapter's Redis is unavailable ({type(exc).__name__}); retry later",
+                headers={"Retry-After": "1"},
+            )
+        metrics.BATCHES.labels("200").inc()
+        # Serialized here: FastAPI would validate the model once more on the way out.
+        return Response(response.model_dump_json(), media_type="application/json")
+
+
 def create_app(settings: SearchSettings) -> FastAPI:
     """The internal app; `app.state.public_app` is the public listener's, over the same
     state (serve it on `SEARCH_PUBLIC_PORT`). Raises ServiceTokenMissing without a token."""
@@ -145,43 +173,19 @@ def create_app(settings: SearchSettings) -> FastAPI:
     app.state.public_app = create_public_app(state.signer, state.images)
     install_error_handlers(app)
     mount_metrics(app)
-    errors: dict[int | str, dict[str, Any]] = {
-        422: {"model": ErrorResponse},
-        413: {"model": ErrorResponse},
-    }
-
-    @app.post("/v1/search", response_model=SearchResponse, responses=errors)
-    async def search(body: SearchRequest) -> Response:
-        """Search every entry (text query or image) concurrently; one result per entry."""
-        # FastAPI's own server span continues the caller's trace; this one is inside it.
-        with _tracer.start_as_current_span("search.batch"):
-            try:
-                response = await state.service.search(body)
-            except InvalidEntry as exc:
-                metrics.BATCHES.labels("422").inc()
-                return error_response(422, str(exc), param=exc.param)
-            except RedisError as exc:  # the cache lookup itself failed: nothing can be served
-                metrics.BATCHES.labels("503").inc()
-                log.warning("batch refused: Redis unavailable (%s)", type(exc).__name__)
-                return error_response(
-                    503,
-                    f"the adapter's Redis is unavailable ({type(exc).__name__}); retry later",
-                    headers={"Retry-After": "1"},
-                )
-            metrics.BATCHES.labels("200").inc()
-            # Serialized here: FastAPI would validate the model once more on the way out.
-            return Response(response.model_dump_json(), media_type="application/json")
-
-    @app.get("/healthz")
-    async def healthz() -> dict[str, str]:
-        return {"status": "ok"}
-
-    @app.get("/readyz")
-    async def readyz() -> JSONResponse:
-        try:
-            await state.redis.ping()
-        except RedisError as exc:
-            return error_response(503, f"Redis is unreachable ({type(exc).__name__})")
-        return JSONResponse({"status": "ready", "backend": state.backend.name})
-
+    app.state.search = state.service
+    app.include_router(router)
+    health.install(app, _Probes(state))
     return app
+
+
+@dataclass(frozen=True)
+class _Probes:
+    state: _State
+
+    def health(self) -> dict[str, Any]:
+        return {}
+
+    async def ready(self) -> dict[str, Any]:
+        await health.redis_answers(self.state.redis.ping())
+        return {"backend": self.state.backend.name}

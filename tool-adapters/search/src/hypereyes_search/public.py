@@ -7,7 +7,7 @@ so exposing it exposes no search, no cache and no SerpAPI key. The internal list
 (`/v1/search`, health, metrics) stays inside the deployment.
 """
 
-from fastapi import FastAPI, Request, Response
+from fastapi import APIRouter, FastAPI, Request, Response
 from fastapi.responses import JSONResponse
 from opentelemetry import trace
 from redis.exceptions import RedisError
@@ -26,22 +26,28 @@ def create_public_app(signer: ImageURLSigner, images: ImageStore) -> FastAPI:
     """The public listener's app, over the internal app's signer and image store."""
     # No redirect from a trailing slash (`/v1/images/x/`): a 404 like everything else.
     app = FastAPI(docs_url=None, redoc_url=None, openapi_url=None, redirect_slashes=False)
-
-    @app.exception_handler(HTTPException)
-    async def _not_here(_: Request, exc: HTTPException) -> JSONResponse:
-        # A 405 (another method on an image's path) says a route is there: 404 like any.
-        metrics.PUBLIC_REQUESTS.labels("not_found").inc()
-        return error_response(404, "not found: this address serves signed image links only")
-
-    @app.api_route("/v1/images/{token}", methods=["GET", "HEAD"])
-    async def image(token: str) -> Response:
-        with _tracer.start_as_current_span("image.fetch") as span:
-            outcome, response = await _image(signer, images, token)
-            span.set_attribute("hypereyes.outcome", outcome)
-            metrics.PUBLIC_REQUESTS.labels(outcome).inc()
-            return response
-
+    app.state.signer, app.state.images = signer, images
+    app.exception_handler(HTTPException)(_not_here)
+    app.include_router(router)
     return app
+
+
+router = APIRouter()
+
+
+async def _not_here(_: Request, exc: Exception) -> JSONResponse:
+    # A 405 (another method on an image's path) says a route is there: 404 like any.
+    metrics.PUBLIC_REQUESTS.labels("not_found").inc()
+    return error_response(404, "not found: this address serves signed image links only")
+
+
+@router.api_route("/v1/images/{token}", methods=["GET", "HEAD"])
+async def image(request: Request, token: str) -> Response:
+    with _tracer.start_as_current_span("image.fetch") as span:
+        outcome, response = await _image(request.app.state.signer, request.app.state.images, token)
+        span.set_attribute("hypereyes.outcome", outcome)
+        metrics.PUBLIC_REQUESTS.labels(outcome).inc()
+        return response
 
 
 async def _image(signer: ImageURLSigner, images: ImageStore, token: str) -> tuple[str, Response]:
