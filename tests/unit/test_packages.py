@@ -99,3 +99,29 @@ def test_the_search_clients_modules_need_only_its_base_dependencies() -> None:
         modules = _imports(src / name) - {"hypereyes_search", "hypereyes"}
         for module in modules:
             assert {_normal(d) for d in _distributions()[module]} & base, (name, module)
+
+
+def _graph() -> list[tuple[str, set[str]]]:
+    """The README's package graph: each member, bottom first, and what it depends on."""
+    rows = []
+    for line in (ROOT / "README.md").read_text().splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if len(cells) == 2 and re.fullmatch(r"`hypereyes[\w-]*`", cells[0]):
+            rows.append((cells[0].strip("`"), set(re.findall(r"`([\w-]+)`", cells[1]))))
+    return rows
+
+
+def _ours(path: str) -> set[str]:
+    """The workspace members a member's pyproject.toml depends on."""
+    project = tomllib.loads((ROOT / path / "pyproject.toml").read_text())["project"]
+    names = {re.split(r"[=<>; \[]", dep, maxsplit=1)[0] for dep in project["dependencies"]}
+    return {name for name in names if name.startswith("hypereyes")}
+
+
+def test_the_readme_graph_is_each_members_dependencies_bottom_up() -> None:
+    graph = _graph()
+    declared = {_member(path)[0]: _ours(path) for path in WORKSPACE["members"]}
+    assert dict(graph) == declared
+    order = [name for name, _ in graph]
+    for name, below in graph:  # every dependency is listed before its dependent
+        assert all(order.index(dep) < order.index(name) for dep in below), name
