@@ -7,6 +7,7 @@ branch's `contentSchema` (Draft 2020-12, references resolved in the document); a
 branch is met by some real event."""
 
 import base64
+import functools
 import json
 from collections.abc import AsyncIterator, Iterator
 from typing import Any, cast
@@ -20,9 +21,8 @@ from demo.mosaics import HERE, MOSAICS
 from hypereyes_api.events import RunEvent
 from hypereyes_api.runs import RunInfo
 from hypereyes_gateway.gateway import Gateway
-from hypereyes_gateway.openai import responses_router
-from hypereyes_gateway.openai import router as chat_router
-from hypereyes_gateway.openai.completion import RunCompletion
+from hypereyes_gateway.openai.chat.serving import RunCompletion, chunks
+from hypereyes_gateway.openai.responses import router as responses_router
 from hypereyes_gateway.routes import runs
 from hypereyes_harness.stack import Stack, stack
 from hypereyes_orchestrator.client import TooSlow
@@ -217,7 +217,9 @@ async def test_a_chat_completions_chunks_then_done(
     assert json.loads(events[-2]["data"])["usage"]["total_tokens"] > 0
     # Cut off: OpenAI's error body, then `[DONE]`.
     completion = RunCompletion("run_0123", "hypereyes", None)
-    failed = await cut_off(chat_router._stream(FAILING, "key", completion, False))
+    info = functools.partial(FAILING.info, "key", "run_0123")
+    stream = chunks(completion, FAILING.follow("key", "run_0123"), info, False)
+    failed = await cut_off(stream)
     document.check("chat", failed)
     assert "error" in json.loads(failed[-2]["data"]) and failed[-1] == {"data": "[DONE]"}
     assert document.unmet("chat") == []

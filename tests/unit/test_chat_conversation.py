@@ -2,8 +2,8 @@
 
 from typing import Any
 
+from hypereyes_gateway.openai.chat.protocol import RequestMessage
 from hypereyes_gateway.openai.conversation import conversation
-from hypereyes_gateway.openai.protocol import RequestMessage
 
 PNG = "data:image/png;base64,iVBORw0KGgo="
 

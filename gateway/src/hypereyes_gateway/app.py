@@ -20,8 +20,8 @@ from hypereyes_gateway.deps import Parts, parts_of
 from hypereyes_gateway.fetch import ImageFetcher
 from hypereyes_gateway.gateway import Gateway
 from hypereyes_gateway.inputs import Inputs
-from hypereyes_gateway.openai import responses_router
-from hypereyes_gateway.openai import router as openai
+from hypereyes_gateway.openai.chat import router as openai
+from hypereyes_gateway.openai.responses import router as responses_router
 from hypereyes_gateway.request_metrics import RequestMetrics
 from hypereyes_gateway.routes import ask, recordings, runs, viewer
 from hypereyes_gateway.settings import GatewaySettings

@@ -14,8 +14,8 @@ from hypereyes.errors import ErrorResponse
 from hypereyes.openai_chat import OpenAIErrorResponse
 from hypereyes_api.events import EVENT_MODELS
 from hypereyes_api.v1 import AskResponse, StreamError
-from hypereyes_gateway.openai.protocol import Chunk
-from hypereyes_gateway.openai.responses_protocol import RESPONSE_EVENTS
+from hypereyes_gateway.openai.chat.protocol import Chunk
+from hypereyes_gateway.openai.responses.protocol import RESPONSE_EVENTS
 
 Responses = dict[int | str, dict[str, Any]]
 OPENAPI_VERSION = "3.2.0"

@@ -9,9 +9,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hypereyes.protocol.prompts import with_images
+from hypereyes_api.runs import RunOptions
 from hypereyes_api.v1 import ImageInput
+from hypereyes_gateway.chain import Earlier
 from hypereyes_gateway.errors import ApiError
-from hypereyes_gateway.openai.protocol import RequestMessage
+from hypereyes_gateway.gateway import Ask, Surface
+from hypereyes_gateway.openai.chat.protocol import RequestMessage
 
 MAX_URL_CHARS = 2048
 
@@ -22,6 +25,25 @@ class Conversation:
     images: list[ImageInput]
     history: list[tuple[str, str]]
     """The earlier exchanges: (what the user asked, what the assistant answered)."""
+
+    def ask(
+        self,
+        options: RunOptions,
+        surface: Surface,
+        *,
+        tags: dict[str, str] | None = None,
+        earlier: Earlier | None = None,
+    ) -> Ask:
+        """The conversation asked by `surface`'s API (`Ask` says what the rest are)."""
+        return Ask(
+            question=self.question,
+            images=self.images,
+            options=options,
+            history=self.history,
+            surface=surface,
+            tags=tags or {},
+            earlier=earlier,
+        )
 
 
 def conversation(messages: Sequence[RequestMessage], *, param: str = "messages") -> Conversation:

@@ -8,7 +8,7 @@ from hypereyes_api.runs import RunOptions, RunResult
 from hypereyes_gateway import steps
 from hypereyes_gateway.errors import ApiError
 from hypereyes_gateway.gateway import Gateway
-from hypereyes_gateway.openai.protocol import ChatRun
+from hypereyes_gateway.openai.chat.protocol import ChatRun
 from hypereyes_orchestrator.client import TooSlow
 
 log = logging.getLogger(__name__)

@@ -9,14 +9,19 @@ The search steps are one `reasoning` item, a summary part per step; the answer i
 `message` item's `output_text`.
 """
 
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
+from pydantic import BaseModel
+from redis.exceptions import RedisError
+
+from hypereyes_api.events import RunEvent, RunStarted
 from hypereyes_api.runs import RunInfo, RunResult
-from hypereyes_gateway import sse
+from hypereyes_gateway import sse, steps
 from hypereyes_gateway.errors import ApiError
-from hypereyes_gateway.openai.completion import CHARS_PER_TOKEN
-from hypereyes_gateway.openai.responses_protocol import (
+from hypereyes_gateway.openai.chat.serving import CHARS_PER_TOKEN
+from hypereyes_gateway.openai.responses.protocol import (
     IncompleteDetails,
     InputTokensDetails,
     MessageItem,
@@ -30,7 +35,8 @@ from hypereyes_gateway.openai.responses_protocol import (
     ResponseUsage,
     SummaryText,
 )
-from hypereyes_gateway.openai.served import run_summary
+from hypereyes_gateway.openai.served import cut_off, run_summary
+from hypereyes_orchestrator.client import TooSlow
 
 STATUSES: dict[str, ResponseStatus] = {
     "queued": "queued",
@@ -212,3 +218,109 @@ def _error(result: RunResult) -> ResponseError | None:
     if result.status == "timeout":
         return ResponseError(code="timeout", message=result.error or "the run timed out")
     return None
+
+
+FINAL_EVENTS = {
+    "completed": "response.completed",
+    "incomplete": "response.incomplete",
+    "failed": "response.failed",
+    "cancelled": "response.failed",  # the Responses stream has no event of its own for it
+}
+
+
+async def response_events(
+    run_id: str,
+    model: str,
+    events: AsyncIterator[RunEvent | bytes],
+    info: Callable[[], Awaitable[RunInfo]],
+    starting_after: int = -1,
+) -> AsyncIterator[bytes]:
+    """The Responses stream of a run, each event numbered (`EventLog`: those up to
+    `starting_after` skipped, for a client resuming), from its events (keep-alive bytes
+    passed on) and `info` (the run as it stands, read as the stream begins and once the
+    run has ended). A stream cut off ends with an `error` event that says how to resume."""
+    log = EventLog(starting_after)
+    try:
+        async for frame in _events(log, model, events, info):
+            if frame is not None:
+                yield frame
+    except (TooSlow, RedisError, ApiError) as exc:  # begun: the error is its last event
+        yield log.error(cut_off_response(run_id, log.last, exc))
+
+
+async def _events(
+    log: EventLog,
+    model: str,
+    events: AsyncIterator[RunEvent | bytes],
+    info: Callable[[], Awaitable[RunInfo]],
+) -> AsyncIterator[bytes | None]:
+    """The response's events in order, each numbered as it is made (`log`)."""
+    view = RunResponse(await info(), model)
+    yield log("response.created", response=_dump(view.object(status="queued")))
+    started, found = False, list[str]()
+    async for event in events:
+        if isinstance(event, bytes):
+            yield event
+            continue
+        if isinstance(event.data, RunStarted) and not started:
+            started = True
+            yield log("response.in_progress", response=_dump(view.object(status="in_progress")))
+            reasoning = _dump(view.reasoning([], done=False))
+            yield log("response.output_item.added", output_index=0, item=reasoning)
+        text = steps.describe(event)
+        if text and started:
+            for frame in _step(log, view.reasoning_id, len(found), text):
+                yield frame
+            found.append(text)
+    view = RunResponse(await info(), model)
+    index = 0
+    if started:
+        yield log("response.output_item.done", output_index=0, item=_dump(view.reasoning(found)))
+        index = 1
+    text, _ = view.answer()
+    if text:
+        for frame in _answer(log, view, index, text):
+            yield frame
+    final = FINAL_EVENTS.get(view.status(), "response.completed")
+    yield log(final, response=_dump(view.object(found)))
+
+
+def cut_off_response(run_id: str, last: int, exc: Exception) -> str:
+    if isinstance(exc, ApiError):  # the run is gone: nothing to resume
+        return exc.message
+    response_id = "resp_" + run_id.removeprefix("run_")
+    return (
+        f"{cut_off(run_id, exc).split(';')[0]}; the response goes on: resume with "
+        f"GET /v1/responses/{response_id}?stream=true&starting_after={last}"
+    )
+
+
+def _step(log: EventLog, item: str, number: int, text: str) -> list[bytes | None]:
+    at = {"item_id": item, "output_index": 0, "summary_index": number}
+    return [
+        log("response.reasoning_summary_part.added", **at, part=_summary("")),
+        log("response.reasoning_summary_text.delta", **at, delta=text),
+        log("response.reasoning_summary_text.done", **at, text=text),
+        log("response.reasoning_summary_part.done", **at, part=_summary(text)),
+    ]
+
+
+def _summary(text: str) -> dict[str, str]:
+    return {"type": "summary_text", "text": text}
+
+
+def _answer(log: EventLog, view: RunResponse, index: int, text: str) -> list[bytes | None]:
+    at = {"item_id": view.message_id, "output_index": index, "content_index": 0}
+    empty = {"type": "output_text", "text": "", "annotations": []}
+    return [
+        log("response.output_item.added", output_index=index, item=_dump(view.message(done=False))),
+        log("response.content_part.added", **at, part=empty),
+        log("response.output_text.delta", **at, delta=text, logprobs=[]),
+        log("response.output_text.done", **at, text=text, logprobs=[]),
+        log("response.content_part.done", **at, part={**empty, "text": text}),
+        log("response.output_item.done", output_index=index, item=_dump(view.message())),
+    ]
+
+
+def _dump(model: BaseModel) -> dict[str, object]:
+    return model.model_dump(mode="json", exclude_none=True)

@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal, Self
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from hypereyes.openai_chat import ImagePart, ImageURL, TextPart, omitted
-from hypereyes_gateway.openai.protocol import (
+from hypereyes_gateway.openai.chat.protocol import (
     MAX_MESSAGES,
     ChatRun,
     RequestMessage,
@@ -171,6 +171,8 @@ OutputItem = ReasoningItem | MessageItem
 
 class InputTokensDetails(BaseModel):
     cached_tokens: int = 0
+    cache_write_tokens: int = 0
+    """Required by OpenAI's schema; vLLM reports the prefix cache's hits, not its writes."""
 
 
 class OutputTokensDetails(BaseModel):

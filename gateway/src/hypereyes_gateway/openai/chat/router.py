@@ -1,32 +1,29 @@
 """`POST /v1/chat/completions` and `GET /v1/models`, as the `openai` SDK speaks them: the
 agent's answer to the last user message (`conversation`), its search steps as
-`reasoning_content` (`completion`)."""
+`reasoning_content` (`serving`)."""
 
 import asyncio
-from collections.abc import AsyncIterator
+import functools
 
 from fastapi import APIRouter, Depends, Response
 from fastapi.sse import EventSourceResponse
-from redis.exceptions import RedisError
 
-from hypereyes.openai_chat import Delta, ModelCard, ModelList, OpenAIError, OpenAIErrorResponse
+from hypereyes.openai_chat import ModelCard, ModelList
 from hypereyes_api.runs import RunInfo
-from hypereyes_gateway import sse, steps
+from hypereyes_gateway import sse
 from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId, api_key
 from hypereyes_gateway.errors import ApiError
-from hypereyes_gateway.gateway import CHAT, QUEUE_GRACE_S, Ask, Gateway
-from hypereyes_gateway.openai.completion import RunCompletion, finished
+from hypereyes_gateway.gateway import CHAT, QUEUE_GRACE_S, Gateway
+from hypereyes_gateway.openai.chat.protocol import ChatRequest, Completion
+from hypereyes_gateway.openai.chat.serving import RunCompletion, chunks, finished
 from hypereyes_gateway.openai.conversation import conversation
-from hypereyes_gateway.openai.protocol import ChatRequest, Chunk, Completion
 from hypereyes_gateway.openai.served import (
     check_model,
-    cut_off,
     ignored_header,
     run_options,
     step_texts,
 )
 from hypereyes_gateway.openapi import CHAT_STREAM, event_stream, openai_errors
-from hypereyes_orchestrator.client import TooSlow
 
 # A body without a Content-Type is read as JSON, as it always was here (the SDK sends one).
 router = APIRouter(prefix="/v1", tags=["OpenAI"], strict_content_type=False)
@@ -61,21 +58,14 @@ async def completions(
     check_model(body.model, model)
     chat = conversation(body.messages)
     options = run_options(body.temperature, body.top_p, body.seed)
-    submitted = await gateway.submit(
-        key_id,
-        Ask(
-            question=chat.question,
-            images=chat.images,
-            options=options,
-            history=chat.history,
-            surface=CHAT,
-        ),
-    )
+    submitted = await gateway.submit(key_id, chat.ask(options, CHAT))
     run_id = submitted.run_id  # chat completions keep no session
     completion = RunCompletion(run_id, model, body.token_limit)
     if body.stream:
         usage = bool(body.stream_options and body.stream_options.include_usage)
-        return EventSourceResponse(_stream(gateway, key_id, completion, usage), headers=headers)
+        events = sse.with_keepalive(gateway.follow(key_id, run_id))
+        frames = chunks(completion, events, functools.partial(gateway.info, key_id, run_id), usage)
+        return EventSourceResponse(frames, headers=headers)
     try:
         async with asyncio.timeout(options.timeout_s + QUEUE_GRACE_S):
             info, reasoning = await _collect(gateway, key_id, run_id)
@@ -87,40 +77,3 @@ async def completions(
 async def _collect(gateway: Gateway, key_id: str, run_id: str) -> tuple[RunInfo, str]:
     reasoning = await step_texts(gateway, key_id, run_id)
     return await gateway.info(key_id, run_id), "".join(reasoning)
-
-
-async def _stream(
-    gateway: Gateway, key_id: str, completion: RunCompletion, usage: bool
-) -> AsyncIterator[bytes]:
-    yield _frame(completion.chunk(Delta(role="assistant", content="")))
-    run_id = completion.run_id
-    try:
-        async for event in sse.with_keepalive(gateway.follow(key_id, run_id)):
-            if isinstance(event, bytes):
-                yield event
-                continue
-            text = steps.describe(event)
-            if text:
-                yield _frame(completion.chunk(Delta(reasoning_content=text)))
-    except (TooSlow, RedisError, ApiError) as exc:  # begun: the error is its last event
-        error = OpenAIError(message=cut_off(run_id, exc), type="server_error")
-        yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
-        yield sse.done()
-        return
-    try:
-        result = finished(await gateway.info(key_id, run_id))
-    except ApiError as exc:  # the stream has begun: the error is its last event
-        error = OpenAIError(message=exc.message, type="server_error")
-        yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
-        yield sse.done()
-        return
-    content, finish = completion.answer(result)
-    yield _frame(completion.chunk(Delta(content=content)))
-    yield _frame(completion.chunk(Delta(), finish))
-    if usage:
-        yield _frame(completion.usage_chunk(result))
-    yield sse.done()
-
-
-def _frame(data: Chunk | OpenAIErrorResponse, *, exclude_none: bool = False) -> bytes:
-    return sse.frame(None, data.model_dump(mode="json", exclude_none=exclude_none))

@@ -1,8 +1,12 @@
-"""A finished run as a chat completion, whole or in chunks: the answer is the assistant's
-`content`, the search steps its `reasoning_content` (streamed as deltas, as vLLM and
-DeepSeek do), `usage` counts every turn and `hypereyes` names the run."""
+"""A run as a chat completion, whole or in chunks made from its events (`chunks`): the
+answer is the assistant's `content`, the search steps its `reasoning_content` (streamed as
+deltas, as vLLM and DeepSeek do), `usage` counts every turn and `hypereyes` names the run.
+Nothing here speaks HTTP: the router hands it the run's events."""
 
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Literal
+
+from redis.exceptions import RedisError
 
 from hypereyes.openai_chat import (
     AssistantMessage,
@@ -10,12 +14,17 @@ from hypereyes.openai_chat import (
     ChunkChoice,
     CompletionUsage,
     Delta,
+    OpenAIError,
+    OpenAIErrorResponse,
     now,
 )
+from hypereyes_api.events import RunEvent
 from hypereyes_api.runs import RunInfo, RunResult
+from hypereyes_gateway import sse, steps
 from hypereyes_gateway.errors import ApiError
-from hypereyes_gateway.openai.protocol import ChatRun, Chunk, Completion
-from hypereyes_gateway.openai.served import run_summary
+from hypereyes_gateway.openai.chat.protocol import ChatRun, Chunk, Completion
+from hypereyes_gateway.openai.served import cut_off, run_summary
+from hypereyes_orchestrator.client import TooSlow
 
 CHARS_PER_TOKEN = 4
 """`max_tokens` caps the answer at about this many characters per token."""
@@ -93,3 +102,47 @@ class RunCompletion:
 
 def _usage(result: RunResult) -> CompletionUsage:
     return CompletionUsage.count(result.usage.prompt_tokens, result.usage.completion_tokens)
+
+
+async def chunks(
+    completion: RunCompletion,
+    events: AsyncIterator[RunEvent | bytes],
+    info: Callable[[], Awaitable[RunInfo]],
+    usage: bool,
+) -> AsyncIterator[bytes]:
+    """The completion's SSE frames from the run's events (keep-alive bytes passed on): the
+    role, each search step as `reasoning_content`, then (from `info`, the run once ended)
+    the answer, the finish reason, the usage when asked, `[DONE]`. A stream cut off (read
+    too slowly, the store failing, the run lost) ends with an error chunk and `[DONE]`."""
+    yield _frame(completion.chunk(Delta(role="assistant", content="")))
+    run_id = completion.run_id
+    try:
+        async for event in events:
+            if isinstance(event, bytes):
+                yield event
+                continue
+            text = steps.describe(event)
+            if text:
+                yield _frame(completion.chunk(Delta(reasoning_content=text)))
+    except (TooSlow, RedisError, ApiError) as exc:  # begun: the error is its last event
+        error = OpenAIError(message=cut_off(run_id, exc), type="server_error")
+        yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
+        yield sse.done()
+        return
+    try:
+        result = finished(await info())
+    except ApiError as exc:  # the stream has begun: the error is its last event
+        error = OpenAIError(message=exc.message, type="server_error")
+        yield _frame(OpenAIErrorResponse(error=error), exclude_none=True)
+        yield sse.done()
+        return
+    content, finish = completion.answer(result)
+    yield _frame(completion.chunk(Delta(content=content)))
+    yield _frame(completion.chunk(Delta(), finish))
+    if usage:
+        yield _frame(completion.usage_chunk(result))
+    yield sse.done()
+
+
+def _frame(data: Chunk | OpenAIErrorResponse, *, exclude_none: bool = False) -> bytes:
+    return sse.frame(None, data.model_dump(mode="json", exclude_none=exclude_none))

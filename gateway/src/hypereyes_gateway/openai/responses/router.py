@@ -5,41 +5,36 @@ true` answers at once with the run queued behind it; `GET /v1/responses/{id}` re
 `previous_response_id` continuing the chain of responses that ends at it (`chain.py`)."""
 
 import asyncio
+import functools
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
 from fastapi.sse import EventSourceResponse
-from pydantic import BaseModel
-from redis.exceptions import RedisError
 
-from hypereyes_api.events import RunStarted
 from hypereyes_api.runs import RunInfo
-from hypereyes_gateway import sse, steps
+from hypereyes_gateway import sse
 from hypereyes_gateway.chain import Earlier
 from hypereyes_gateway.deps import AppParts, GatewayDep, KeyId
 from hypereyes_gateway.errors import ApiError
-from hypereyes_gateway.gateway import QUEUE_GRACE_S, RESPONSES, Ask, Gateway
-from hypereyes_gateway.openai import responses_protocol as protocol
+from hypereyes_gateway.gateway import QUEUE_GRACE_S, RESPONSES, Gateway
 from hypereyes_gateway.openai.conversation import conversation
-from hypereyes_gateway.openai.responses import Asked, EventLog, RunResponse, run_id_of
+from hypereyes_gateway.openai.responses import protocol
+from hypereyes_gateway.openai.responses.serving import (
+    Asked,
+    RunResponse,
+    response_events,
+    run_id_of,
+)
 from hypereyes_gateway.openai.served import (
     check_model,
-    cut_off,
     ignored_header,
     run_options,
     step_texts,
 )
 from hypereyes_gateway.openapi import RESPONSE_STREAM, event_stream, openai_errors
-from hypereyes_orchestrator.client import TooSlow
 
 router = APIRouter(prefix="/v1/responses", tags=["OpenAI"], strict_content_type=False)
-FINAL_EVENTS = {
-    "completed": "response.completed",
-    "incomplete": "response.incomplete",
-    "failed": "response.failed",
-    "cancelled": "response.failed",  # the Responses stream has no event of its own for it
-}
 
 
 @router.post(
@@ -70,18 +65,8 @@ async def create(
     earlier = await _continued(gateway, key_id, body.previous_response_id)
     asked = Asked(body.background, body.previous_response_id, body.max_output_tokens)
     options = run_options(body.temperature, body.top_p, body.seed)
-    submitted = await gateway.submit(
-        key_id,
-        Ask(
-            question=chat.question,
-            images=chat.images,
-            options=options,
-            history=chat.history,
-            surface=RESPONSES,
-            tags=asked.tags(),
-            earlier=earlier,
-        ),
-    )
+    ask = chat.ask(options, RESPONSES, tags=asked.tags(), earlier=earlier)
+    submitted = await gateway.submit(key_id, ask)
     run_id = submitted.run_id
     if body.stream:
         return EventSourceResponse(_stream(gateway, key_id, run_id, model), headers=headers)
@@ -220,88 +205,9 @@ async def _continued(gateway: Gateway, key_id: str, previous: str | None) -> Ear
     return Earlier.after(info)
 
 
-async def _stream(
+def _stream(
     gateway: Gateway, key_id: str, run_id: str, model: str, starting_after: int = -1
 ) -> AsyncIterator[bytes]:
-    log = EventLog(starting_after)
-    try:
-        async for frame in _events(log, gateway, key_id, run_id, model):
-            if frame is not None:
-                yield frame
-    except (TooSlow, RedisError, ApiError) as exc:  # begun: the error is its last event
-        yield log.error(cut_off_response(run_id, log.last, exc))
-
-
-async def _events(
-    log: EventLog, gateway: Gateway, key_id: str, run_id: str, model: str
-) -> AsyncIterator[bytes | None]:
-    """The response's events in order, each numbered as it is made (`log`)."""
-    view = RunResponse(await gateway.info(key_id, run_id), model)
-    yield log("response.created", response=_dump(view.object(status="queued")))
-    started, found = False, list[str]()
-    async for event in sse.with_keepalive(gateway.follow(key_id, run_id)):
-        if isinstance(event, bytes):
-            yield event
-            continue
-        if isinstance(event.data, RunStarted) and not started:
-            started = True
-            yield log("response.in_progress", response=_dump(view.object(status="in_progress")))
-            reasoning = _dump(view.reasoning([], done=False))
-            yield log("response.output_item.added", output_index=0, item=reasoning)
-        text = steps.describe(event)
-        if text and started:
-            for frame in _step(log, view.reasoning_id, len(found), text):
-                yield frame
-            found.append(text)
-    view = RunResponse(await gateway.info(key_id, run_id), model)
-    index = 0
-    if started:
-        yield log("response.output_item.done", output_index=0, item=_dump(view.reasoning(found)))
-        index = 1
-    text, _ = view.answer()
-    if text:
-        for frame in _answer(log, view, index, text):
-            yield frame
-    final = FINAL_EVENTS.get(view.status(), "response.completed")
-    yield log(final, response=_dump(view.object(found)))
-
-
-def cut_off_response(run_id: str, last: int, exc: Exception) -> str:
-    if isinstance(exc, ApiError):  # the run is gone: nothing to resume
-        return exc.message
-    response_id = "resp_" + run_id.removeprefix("run_")
-    return (
-        f"{cut_off(run_id, exc).split(';')[0]}; the response goes on: resume with "
-        f"GET /v1/responses/{response_id}?stream=true&starting_after={last}"
-    )
-
-
-def _step(log: EventLog, item: str, number: int, text: str) -> list[bytes | None]:
-    at = {"item_id": item, "output_index": 0, "summary_index": number}
-    return [
-        log("response.reasoning_summary_part.added", **at, part=_summary("")),
-        log("response.reasoning_summary_text.delta", **at, delta=text),
-        log("response.reasoning_summary_text.done", **at, text=text),
-        log("response.reasoning_summary_part.done", **at, part=_summary(text)),
-    ]
-
-
-def _summary(text: str) -> dict[str, str]:
-    return {"type": "summary_text", "text": text}
-
-
-def _answer(log: EventLog, view: RunResponse, index: int, text: str) -> list[bytes | None]:
-    at = {"item_id": view.message_id, "output_index": index, "content_index": 0}
-    empty = {"type": "output_text", "text": "", "annotations": []}
-    return [
-        log("response.output_item.added", output_index=index, item=_dump(view.message(done=False))),
-        log("response.content_part.added", **at, part=empty),
-        log("response.output_text.delta", **at, delta=text, logprobs=[]),
-        log("response.output_text.done", **at, text=text, logprobs=[]),
-        log("response.content_part.done", **at, part={**empty, "text": text}),
-        log("response.output_item.done", output_index=index, item=_dump(view.message())),
-    ]
-
-
-def _dump(model: BaseModel) -> dict[str, object]:
-    return model.model_dump(mode="json", exclude_none=True)
+    events = sse.with_keepalive(gateway.follow(key_id, run_id))
+    info = functools.partial(gateway.info, key_id, run_id)
+    return response_events(run_id, model, events, info, starting_after)
