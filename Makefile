@@ -52,8 +52,10 @@ $(COMPOSE):
 
 compose: $(COMPOSE)
 
+# make up [UP_ARGS="--gateway-port 18080 …"]: every flag of `hypereyes up --help`.
+UP_ARGS ?=
 up: env
-	.venv/bin/hypereyes up
+	.venv/bin/hypereyes up $(UP_ARGS)
 
 # The quick tier: the linters and every test that starts no process (none of
 # tests/conftest.py's PROCESS_FIXTURES, no `procs` mark); what it leaves out, make test runs.

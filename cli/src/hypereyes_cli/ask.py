@@ -1,4 +1,5 @@
-"""`hypereyes ask IMAGE "QUESTION"`: ask the gateway and watch the run live.
+"""`hypereyes ask [IMAGE …] "QUESTION"`: ask the gateway and watch the run live (images
+are optional: a text-only question, or a `--session` follow-up, is asked the same way).
 
 Each round's reasoning, the regions and queries it searched and what came back, then
 the answer with its tokens, rounds and latency; `--json` prints the final answer object
@@ -55,18 +56,20 @@ def ask(
     out: TextIO = sys.stdout,
 ) -> dict[str, Any]:
     """Stream one run from the gateway, printing it as it goes; returns the final answer."""
-    files = [("image", (p.name, _read(p), "application/octet-stream")) for p in images]
-    form = {"question": question, "options": json.dumps({"stream": True})}
+    # Every field a part of a multipart form, images or not: with no file httpx would
+    # send a url-encoded form, which the gateway refuses (415).
+    fields = {"question": question, "options": json.dumps({"stream": True})}
     if session:
-        form["session_id"] = session
+        fields["session_id"] = session
+    parts = [(name, (None, value.encode())) for name, value in fields.items()]
+    files = [("image", (p.name, _read(p), "application/octet-stream")) for p in images]
     headers = {"Authorization": f"Bearer {key}", "Accept": "text/event-stream"}
     final: dict[str, Any] = {}
     try:
         with httpx.stream(
             "POST",
             f"{url.rstrip('/')}/v1/ask",
-            data=form,
-            files=files,
+            files=[*parts, *files],
             headers=headers,
             timeout=httpx.Timeout(30, read=None),
         ) as response:

@@ -1,11 +1,13 @@
 """`hypereyes up`: the whole stack on this machine, no Docker needed.
 
-Redis (REDIS_URL, else one on 6379, else a private one, append-only in
-`.hypereyes/redis`), the search adapter (the local demo corpus unless a SerpAPI key is
-set), policy-sim unless POLICY_URL names a real vLLM, orchestrator workers and the gateway,
-as child processes (the harness's `StackSpec`), all started at once and each waited on
-until it is healthy before anything is printed. A development API key is made
-once (`.hypereyes/dev_api_key`) unless HYPEREYES_API_KEYS is set. Ctrl-C stops everything.
+Redis (REDIS_URL when set, and it says so; else a private one of its own, append-only
+in `.hypereyes/redis`: never a Redis it was not given), the search adapter (the local
+demo corpus unless a SerpAPI key is set), policy-sim unless POLICY_URL names a real vLLM,
+orchestrator workers and the gateway, as child processes (the harness's `StackSpec`).
+Every port is checked before anything starts; all start at once, and the addresses and
+examples are printed once every one is healthy. A development API key is made once
+(`.hypereyes/dev_api_key`) unless HYPEREYES_API_KEYS is set. Ctrl-C stops everything; so
+does any child exiting, with the end of its log.
 """
 
 import contextlib
@@ -21,6 +23,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
+from urllib.parse import urlsplit, urlunsplit
 
 from hypereyes_harness.procs import Service
 from hypereyes_harness.stack import GATEWAY, POLICY, SEARCH, WORKER, StackSpec, start
@@ -33,28 +36,38 @@ from hypereyes_harness.supervisor import (
     stop_all,
 )
 
-DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
 DEV_KEY_FILE = Path(".hypereyes/dev_api_key")
 REDIS_FOLDER = Path(".hypereyes/redis")
 """The private Redis's data: runs and the search cache outlive a restart of `up`."""
 DEMO_IMAGE = "demo/two_people.jpg"
 DEMO_QUESTION = "Who are the two people in this picture?"
+TEXT_QUESTION = "Who was Grace Hopper?"
+"""A question with no image: `hypereyes ask` asks those too."""
 
 
 @contextlib.contextmanager
 def _redis(url: str | None) -> Iterator[str]:
-    """REDIS_URL when set; else the local Redis on 6379 when up; else a private one, its
-    append-only file kept in REDIS_FOLDER."""
+    """REDIS_URL when set; else a private Redis, its append-only file kept in
+    REDIS_FOLDER (runs and the search cache outlive a restart of `up`)."""
     if url:
+        shown = _without_password(url)
         if not redis_reachable(url):
-            raise SystemExit(f"hypereyes up: REDIS_URL {url} is not reachable")
+            raise SystemExit(f"hypereyes up: REDIS_URL {shown} is not reachable")
+        print(f"using the Redis at REDIS_URL: {shown}", flush=True)
         yield url
-    elif redis_reachable(DEFAULT_REDIS_URL):
-        yield DEFAULT_REDIS_URL
-    else:
-        with redis_server(folder=REDIS_FOLDER) as started:
-            print(f"started redis-server at {started} (append-only, in {REDIS_FOLDER})")
-            yield started
+        return
+    with redis_server(folder=REDIS_FOLDER) as started:
+        print(f"started a private redis-server at {started} (append-only, in {REDIS_FOLDER})")
+        yield started
+
+
+def _without_password(url: str) -> str:
+    """A Redis URL fit to print: its password, if any, replaced."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
+    return urlunsplit(parts._replace(netloc=netloc))
 
 
 def dev_key() -> str:
@@ -83,7 +96,8 @@ def _examples(gateway_url: str, key: str | None) -> str:
     return f"""{intro}
   curl -s {gateway_url}/v1/ask -H {header} \\
     -F image=@{DEMO_IMAGE} -F question={shlex.quote(DEMO_QUESTION)}
-  .venv/bin/hypereyes ask {DEMO_IMAGE} {shlex.quote(DEMO_QUESTION)}
+  .venv/bin/hypereyes ask --url {gateway_url} {DEMO_IMAGE} {shlex.quote(DEMO_QUESTION)}
+  .venv/bin/hypereyes ask --url {gateway_url} {shlex.quote(TEXT_QUESTION)}
   .venv/bin/python - <<'PY'
 import base64, os, openai
 image = base64.b64encode(open("{DEMO_IMAGE}", "rb").read()).decode()
@@ -138,8 +152,9 @@ def _spec(host: str, ports: Ports, redis_url: str, workers: int, gateway_workers
     )
 
 
-def _check_ports(spec: StackSpec, ports: Ports) -> None:
-    """Every port free before anything starts: a taken one names the flag that moves it."""
+def _check_ports(spec: StackSpec, ports: Ports, gateway_workers: int) -> None:
+    """Every port free before anything starts: a taken one names its service and the flag
+    that moves it."""
     flags = {
         ports.search: "--search-port",
         ports.search_public: "--search-public-port",
@@ -147,20 +162,26 @@ def _check_ports(spec: StackSpec, ports: Ports) -> None:
         ports.gateway: "--gateway-port",
     }
     for service in spec.services():
-        for port in (service.port, *(also for also, _ in service.also)):
-            if not port_is_free(spec.host, port):
-                flag = flags.get(port, "--worker-port")
-                raise SystemExit(
-                    f"hypereyes up: port {port} on {spec.host} is taken; stop what uses it "
-                    f"or choose another with {flag}"
-                )
+        label = _label(service, gateway_workers)
+        listeners = [
+            (service.port, label),
+            *((p, f"{label}'s {what} listener") for p, what in service.also),
+        ]
+        for port, what in listeners:
+            if port_is_free(spec.host, port):
+                continue
+            flag = flags.get(port, "--worker-port")
+            raise SystemExit(
+                f"hypereyes up: port {port} on {spec.host} ({what}) is taken; stop what uses "
+                f'it or move it with {flag} (make up UP_ARGS="{flag} PORT")'
+            )
 
 
 def up(host: str, ports: Ports, *, workers: int = 1, gateway_workers: int = 1) -> None:
     """The stack, with `workers` orchestrator workers on the ports from `ports.worker` on
     (each its own process: runs spread over them through the one Redis stream) and
     `gateway_workers` gateway processes on `ports.gateway`, all started at once."""
-    _check_ports(_spec(host, ports, "", workers, gateway_workers), ports)
+    _check_ports(_spec(host, ports, "", workers, gateway_workers), ports, gateway_workers)
     with _redis(os.environ.get("REDIS_URL")) as redis_url:
         spec = _spec(host, ports, redis_url, workers, gateway_workers)
         key = None if os.environ.get("HYPEREYES_API_KEYS") else dev_key()
