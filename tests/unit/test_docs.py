@@ -192,3 +192,15 @@ def test_the_layout_names_every_module(package: str) -> None:
     }
     assert modules, package
     assert sorted(modules - _layout().get(package, set())) == []
+
+
+def test_the_readme_is_short_and_names_only_documents_the_repository_has() -> None:
+    """A newcomer's first page: at most 300 lines (the detail is in docs/), and every
+    document it names (`….md`, `….tex`), linked or not, is in the repository (but what
+    its commands write, in `results/`)."""
+    text = README.read_text()
+    assert len(text.splitlines()) <= 300
+    named = set(re.findall(r"`([\w./-]+\.(?:md|tex))`", text))
+    named |= {target for target in _links(README) if target.endswith((".md", ".tex"))}
+    written = {name for name in named if name.startswith("results/")}
+    assert sorted(name for name in named - written if not (ROOT / name).exists()) == []
