@@ -9,7 +9,7 @@ from typing import Any
 
 from fastapi import FastAPI
 
-from hypereyes import health
+from hypereyes import docs, health
 from hypereyes.body_limit import BodySizeLimit, JsonShape
 from hypereyes.health import NotReady
 from hypereyes.redis_client import create_redis
@@ -63,6 +63,9 @@ def create_app(settings: GatewaySettings) -> FastAPI:
         lifespan=lifespan,
         # No redirect from a trailing slash: FastAPI's would name the request's Host.
         redirect_slashes=False,
+        # Served by `docs.install`, from the service itself rather than a CDN.
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.parts = _parts(settings)
     app.add_middleware(RequestMetrics)
@@ -78,6 +81,7 @@ def create_app(settings: GatewaySettings) -> FastAPI:
     for module in (ask, runs, recordings, openai, responses_router, viewer):
         app.include_router(module.router)
     health.install(app, _Probes(app.state.parts.runs))
+    docs.install(app)
     return app
 
 

@@ -10,7 +10,7 @@ from typing import Any
 
 from fastapi import FastAPI
 
-from hypereyes import health
+from hypereyes import docs, health
 from hypereyes.errors import install_error_handlers
 from hypereyes.health import NotReady
 from hypereyes.redis_client import RedisClient, create_redis
@@ -59,10 +59,14 @@ def create_app(settings: OrchestratorSettings) -> FastAPI:
         lifespan=lifespan,
         # No redirect from a trailing slash: FastAPI's would name the request's Host.
         redirect_slashes=False,
+        # Served by `docs.install`, from the service itself rather than a CDN.
+        docs_url=None,
+        redoc_url=None,
     )
     install_error_handlers(app)
     mount_metrics(app)
     health.install(app, _Probes(worker, redis))
+    docs.install(app)
     return app
 
 

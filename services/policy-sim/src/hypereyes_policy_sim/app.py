@@ -8,7 +8,7 @@ from fastapi import APIRouter, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
-from hypereyes import health
+from hypereyes import docs, health
 from hypereyes.errors import describe_location
 from hypereyes.openai_chat import ModelCard, ModelList, VLLMChatRequest
 from hypereyes.service_token import ServiceAuth, ServiceTokenMissing
@@ -36,6 +36,9 @@ def create_app(settings: SimSettings) -> FastAPI:
         summary="vLLM's OpenAI API answered by a scripted or heuristic policy: not a model.",
         # No redirect from a trailing slash: FastAPI's would name the request's Host.
         redirect_slashes=False,
+        # Served by `docs.install`, from the service itself rather than a CDN.
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.simulator, app.state.settings = Simulator(settings), settings
     tokens = settings.HYPEREYES_SERVICE_TOKEN.get_secret_value()
@@ -44,6 +47,7 @@ def create_app(settings: SimSettings) -> FastAPI:
     app.exception_handler(RequestValidationError)(_invalid)
     app.exception_handler(Exception)(_unexpected)
     health.install(app, _Probes())
+    docs.install(app)
     app.include_router(router)
     if settings.SIM_CONTROL:
         app.include_router(control)

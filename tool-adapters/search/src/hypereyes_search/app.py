@@ -13,7 +13,7 @@ from fastapi import APIRouter, FastAPI, Request, Response
 from opentelemetry import trace
 from redis.exceptions import RedisError
 
-from hypereyes import health
+from hypereyes import docs, health
 from hypereyes.body_limit import BodySizeLimit
 from hypereyes.errors import ErrorResponse, error_response, install_error_handlers
 from hypereyes.imagestore import ImageStore
@@ -164,6 +164,9 @@ def create_app(settings: SearchSettings) -> FastAPI:
         lifespan=lifespan,
         # No redirect from a trailing slash: FastAPI's would name the request's Host.
         redirect_slashes=False,
+        # Served by `docs.install`, from the service itself rather than a CDN.
+        docs_url=None,
+        redoc_url=None,
     )
     # Not FastAPI's `max_body_size`: its 413 is plain text ("Content Too Large") when
     # Content-Length is over, and says no limit; ours is the JSON error body with it.
@@ -176,6 +179,7 @@ def create_app(settings: SearchSettings) -> FastAPI:
     app.state.search = state.service
     app.include_router(router)
     health.install(app, _Probes(state))
+    docs.install(app)
     return app
 
 
