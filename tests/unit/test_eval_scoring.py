@@ -3,9 +3,10 @@
 import pytest
 
 from hypereyes_api.v1 import LatencyMs, Usage
+from hypereyes_eval import html
 from hypereyes_eval.bench import Answer
 from hypereyes_eval.records import Judgement, Record
-from hypereyes_eval.report import compare, markdown
+from hypereyes_eval.report import NO_FLIP, compare, markdown
 from hypereyes_eval.scoring import by_category, cas, flips, percentile
 
 # The paper's Table (tab:CAS): method, then (#Tok (k), #Tool, Acc %, CAS) on BCVL and IMEB.
@@ -115,4 +116,18 @@ def test_the_markdown_report_has_a_row_per_category_and_the_flips() -> None:
     rows = [line for line in text.splitlines() if line.startswith("| ")]
     assert [r.split(" | ")[0] for r in rows[1:4]] == ["| all", "| x", "| y"]
     assert "### Items that flipped" in text
-    assert "| 1 | wrong | question 1? |" in text and "| 2 | right | question 2? |" in text
+    assert "| item | right in | question | this run answered | other answered |" in text
+    assert "| 1 | this run | question 1? |" in text and "| 2 | other | question 2? |" in text
+
+
+def test_a_comparison_names_its_runs_and_says_when_nothing_flipped() -> None:
+    names = ("new.jsonl", "before.jsonl")
+    before = [record("1", tokens=2000), record("2", correct=False)]
+    after = [record("1", tokens=1000), record("2", correct=False)]
+    text = markdown(before, other=after, names=names)
+    assert "|  | new.jsonl | before.jsonl | before.jsonl − new.jsonl |" in text
+    assert NO_FLIP in text and "| item |" not in text  # no empty table
+    page = html.page(before, other=after, names=names)
+    assert "<th>before.jsonl − new.jsonl</th>" in page and f"<p>{NO_FLIP}</p>" in page
+    flipped = markdown(before, other=[record("1", correct=False), record("2")], names=names)
+    assert "| 1 | new.jsonl |" in flipped and "| 2 | before.jsonl |" in flipped

@@ -24,7 +24,7 @@ from hypereyes_eval import records
 from hypereyes_eval.bench import FORMATS, load
 from hypereyes_eval.judges import Judge
 from hypereyes_eval.judges.match import MatchJudge
-from hypereyes_eval.report import markdown, print_report
+from hypereyes_eval.report import NAMES, markdown, print_report
 from hypereyes_eval.runner import (
     BudgetName,
     Evaluation,
@@ -268,6 +268,14 @@ def _message(answer: httpx.Response) -> str:
         return answer.text[:300]
 
 
+def _names(results: Path, other: Path) -> tuple[str, str]:
+    """What a comparison calls the two runs: their files' names (their paths, if those are
+    the same)."""
+    if results.name != other.name:
+        return results.name, other.name
+    return str(results), str(other)
+
+
 def _report(args: argparse.Namespace) -> None:
     from hypereyes_eval import html  # here: matplotlib is slow to import
 
@@ -277,9 +285,10 @@ def _report(args: argparse.Namespace) -> None:
     other = records.read(args.compare) if args.compare else None
     if args.compare and not other:
         raise EvalError(f"{args.compare} has no results")
-    print_report(results, _tables(), other=other)
+    names = _names(args.results, args.compare) if args.compare else NAMES
+    print_report(results, _tables(), other=other, names=names)
     md = args.markdown or args.results.with_suffix(".md")
     page = args.html or args.results.with_suffix(".html")
-    md.write_text(markdown(results, other=other), encoding="utf-8")
-    page.write_text(html.page(results, other=other), encoding="utf-8")
+    md.write_text(markdown(results, other=other, names=names), encoding="utf-8")
+    page.write_text(html.page(results, other=other, names=names), encoding="utf-8")
     console.print(f"wrote {md} and {page}")

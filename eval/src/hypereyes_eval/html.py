@@ -17,7 +17,17 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from hypereyes_eval.records import Record
-from hypereyes_eval.report import COLUMNS, compare, describe, row
+from hypereyes_eval.report import (
+    COLUMNS,
+    NAMES,
+    NO_FLIP,
+    compare,
+    compared_columns,
+    describe,
+    flip_columns,
+    flip_row,
+    row,
+)
 from hypereyes_eval.scoring import by_category
 
 _STYLE = """
@@ -123,26 +133,26 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str | None]]) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
-def page(results: Sequence[Record], *, other: Sequence[Record] | None = None) -> str:
-    runs: list[tuple[str, Sequence[Record]]] = [("this run", results)]
+def page(
+    results: Sequence[Record],
+    *,
+    other: Sequence[Record] | None = None,
+    names: tuple[str, str] = NAMES,
+) -> str:
+    runs: list[tuple[str, Sequence[Record]]] = [(names[0], results)]
     parts = [
         f"<h1>{html.escape(describe(results))}</h1>",
         _table(COLUMNS, [row(s) for s in by_category(results)]),
     ]
     if other is not None:
-        runs.append(("other", other))
+        runs.append((names[1], other))
         comparison = compare(results, other)
+        flipped = [flip_row(f, names) for f in comparison.flips]
         parts += [
             f"<h2>Compared with {html.escape(describe(other))}</h2>",
-            _table(("", "this run", "other", "other − this"), comparison.metrics),
+            _table(compared_columns(names), comparison.metrics),
             "<h3>Items that flipped</h3>",
-            _table(
-                ("item", "now", "question", "this run answered", "other answered"),
-                [
-                    (f.id, "right" if f.now_correct else "wrong", f.question, f.before, f.after)
-                    for f in comparison.flips
-                ],
-            ),
+            _table(flip_columns(names), flipped) if flipped else f"<p>{NO_FLIP}</p>",
         ]
     plots = [_accuracy_vs_tokens(runs), _tool_rounds(runs), _categories(runs)]
     images = "".join(f'<img alt="plot" src="data:image/png;base64,{p}">' for p in plots if p)

@@ -108,11 +108,39 @@ def compare(first: Sequence[Record], second: Sequence[Record]) -> Comparison:
     return Comparison(metrics, flips(first, second))
 
 
+NAMES = ("this run", "other")
+"""What a comparison calls its two runs when nothing better is known (their files' names)."""
+
+
+def compared_columns(names: tuple[str, str]) -> tuple[str, ...]:
+    """The side-by-side table's header: the metric, each run, the second less the first."""
+    first, second = names
+    return ("", first, second, f"{second} − {first}")
+
+
+def flip_columns(names: tuple[str, str]) -> tuple[str, ...]:
+    """The flipped items' header: the item, which run was right, the question, each run's
+    answer."""
+    first, second = names
+    return ("item", "right in", "question", f"{first} answered", f"{second} answered")
+
+
+def flip_row(flip: Flip, names: tuple[str, str]) -> tuple[str, str, str, str | None, str | None]:
+    return (
+        flip.id,
+        names[1] if flip.now_correct else names[0],
+        flip.question,
+        flip.before,
+        flip.after,
+    )
+
+
 def print_report(
     results: Sequence[Record],
     console: Console,
     *,
     other: Sequence[Record] | None = None,
+    names: tuple[str, str] = NAMES,
 ) -> None:
     console.print(describe(results))
     table = _terminal(COLUMNS, text=("", "not completed"))
@@ -123,11 +151,11 @@ def print_report(
         return
     comparison = compare(results, other)
     console.print(f"compared with {describe(other)}")
-    side = _terminal(("", "this run", "other", "other − this"), text=("",))
+    side = _terminal(compared_columns(names), text=("",))
     for metric in comparison.metrics:
         side.add_row(*metric)
     console.print(side)
-    _print_flips(comparison.flips, console)
+    _print_flips(comparison.flips, console, names)
 
 
 def _terminal(columns: Sequence[str], *, text: Sequence[str] | None = None) -> Table:
@@ -138,31 +166,35 @@ def _terminal(columns: Sequence[str], *, text: Sequence[str] | None = None) -> T
     return table
 
 
-def _print_flips(flipped: list[Flip], console: Console) -> None:
+def _print_flips(flipped: list[Flip], console: Console, names: tuple[str, str]) -> None:
     if not flipped:
-        console.print("no item flipped")
+        console.print(NO_FLIP)
         return
-    table = _terminal(("item", "now", "question", "this run answered", "other answered"))
+    table = _terminal(flip_columns(names))
     for flip in flipped:
-        now = "right" if flip.now_correct else "wrong"
-        table.add_row(flip.id, now, flip.question, flip.before or "–", flip.after or "–")
+        table.add_row(*(cell or "–" for cell in flip_row(flip, names)))
     console.print(table)
 
 
-def markdown(results: Sequence[Record], *, other: Sequence[Record] | None = None) -> str:
+NO_FLIP = "No item flipped: both runs were right, or both wrong, on every item they share."
+
+
+def markdown(
+    results: Sequence[Record],
+    *,
+    other: Sequence[Record] | None = None,
+    names: tuple[str, str] = NAMES,
+) -> str:
     lines = [f"# {describe(results)}", "", *_md_table(COLUMNS, map(row, by_category(results)))]
     if other is not None:
         comparison = compare(results, other)
         lines += ["", f"## Compared with {describe(other)}", ""]
-        lines += _md_table(("", "this run", "other", "other − this"), comparison.metrics)
+        lines += _md_table(compared_columns(names), comparison.metrics)
         lines += ["", "### Items that flipped", ""]
-        lines += _md_table(
-            ("item", "now", "question", "this run answered", "other answered"),
-            (
-                (f.id, "right" if f.now_correct else "wrong", f.question, f.before, f.after)
-                for f in comparison.flips
-            ),
-        )
+        if not comparison.flips:
+            lines.append(NO_FLIP)
+        else:
+            lines += _md_table(flip_columns(names), (flip_row(f, names) for f in comparison.flips))
     return "\n".join(lines) + "\n"
 
 
