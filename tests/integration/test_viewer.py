@@ -344,3 +344,7 @@ def test_the_page_is_served_under_a_strict_content_security_policy(hx: Stack) ->
     )
     missing = httpx.get(f"{hx.gateway}/viewer/secrets.txt")
     assert missing.status_code == 404 and "no file" in missing.json()["error"]["message"]
+    for icon in ("/favicon.ico", "/viewer/favicon.svg"):  # what browsers ask for, and the page
+        served = httpx.get(f"{hx.gateway}{icon}")
+        assert served.status_code == 200 and served.headers["content-type"] == "image/svg+xml"
+        assert served.content.startswith(b"<svg ")

@@ -1,6 +1,6 @@
 """`/`: the run viewer, a static page of the gateway's own (`viewer/`) that asks with an
 image and draws the run's events as they come. No build step and nothing from outside:
-three files, served under a Content-Security-Policy that allows only this origin's
+three files and an icon, served under a Content-Security-Policy that allows only this origin's
 scripts and styles (no inline script, no `style` attribute), and images from this origin
 or the page's own blobs (the crops, fetched with the key)."""
 
@@ -26,6 +26,7 @@ _MEDIA_TYPES = {
     "index.html": "text/html; charset=utf-8",
     "viewer.js": "text/javascript; charset=utf-8",
     "viewer.css": "text/css; charset=utf-8",
+    "favicon.svg": "image/svg+xml",
 }
 _FILES = {
     name: (resources.files("hypereyes_gateway") / "viewer" / name).read_bytes()
@@ -36,6 +37,13 @@ _FILES = {
 @router.get("/")
 async def page() -> Response:
     return _file("index.html")
+
+
+@router.get("/favicon.ico")
+async def favicon() -> Response:
+    """The icon browsers ask for at the root, whatever page they are on (an SVG: every
+    browser that asks takes one)."""
+    return _file("favicon.svg")
 
 
 @router.get("/viewer/{name}")
