@@ -94,7 +94,9 @@ def page(browser: Browser, network: Balancer) -> Iterator[Page]:
 def save_key(page: Page, key: str) -> None:
     page.fill("#api-key", key)
     page.click("#key-form button")
-    expect(page.locator("#key-state")).to_have_text("saved in this browser")
+    expect(page.locator("#key-state")).to_have_text(
+        "accepted by the gateway, and saved in this browser"
+    )
 
 
 def ask(page: Page, image: Path, question: str = MOSAIC.question) -> None:
@@ -311,9 +313,14 @@ def test_a_follow_up_reuses_the_sessions_image_and_cancel_ends_a_run(page: Page,
 
 
 def test_the_apis_errors_are_shown_in_words(page: Page, hx: Stack) -> None:
-    save_key(page, "not-a-key")
+    # A wrong key is refused when it is entered, and kept nowhere.
+    page.fill("#api-key", "not-a-key")
+    page.click("#key-form button")
+    expect(page.locator("#key-state")).to_contain_text("The API key was refused")
+    expect(page.locator("#key-state")).to_contain_text("it is not saved")
+    assert page.evaluate("localStorage.getItem('hypereyes.apiKey')") is None
     ask(page, HERE / MOSAIC.file)
-    expect(page.locator("#error")).to_contain_text("The API key was refused")
+    expect(page.locator("#error")).to_contain_text("Enter an API key first")
     save_key(page, hx.keys[1])
     ask(page, TOO_LARGE)
     expect(page.locator("#error")).to_contain_text("the limit is 150,000")

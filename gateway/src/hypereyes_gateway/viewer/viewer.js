@@ -487,14 +487,36 @@ async function recent() {
   }));
 }
 
+// A key is kept only once the gateway has accepted it (`GET /v1/models`: authenticated,
+// and it costs nothing), so a mistyped one is told at once, not at the next ask.
+async function saveKey(submit) {
+  submit.preventDefault();
+  const key = $("api-key").value.trim();
+  const state = $("key-state");
+  if (!key) {
+    state.textContent = "enter a key first";
+    return;
+  }
+  state.textContent = "checking the key…";
+  let response;
+  try {
+    response = await fetch("/v1/models", { headers: { Authorization: `Bearer ${key}` } });
+  } catch {
+    state.textContent = "the gateway can't be reached: the key is not saved";
+    return;
+  }
+  if (!response.ok) {
+    state.textContent = `${await problem(response)} — it is not saved`;
+    return;
+  }
+  localStorage.setItem(KEY, key);
+  state.textContent = "accepted by the gateway, and saved in this browser";
+  recent();
+}
+
 function start() {
   $("api-key").value = apiKey();
-  $("key-form").addEventListener("submit", (submit) => {
-    submit.preventDefault();
-    localStorage.setItem(KEY, $("api-key").value.trim());
-    $("key-state").textContent = "saved in this browser";
-    recent();
-  });
+  $("key-form").addEventListener("submit", saveKey);
   $("ask-form").addEventListener("submit", ask);
   $("cancel").addEventListener("click", cancel);
   $("refresh").addEventListener("click", recent);
