@@ -158,6 +158,8 @@ def test_a_run_is_drawn_box_by_box_with_its_crops_results_answer_and_cost(
     expect(page.locator(".query")).to_have_count(len(queries))
 
     expect(page.locator("#answer p")).to_have_text(info["answer"])
+    expect(page.locator("#asked")).to_have_text(MOSAIC.question)
+    expect(page.locator("#cancel")).to_be_disabled()
     expected = {
         "status": info["status"],
         "prompt_tokens": info["usage"]["prompt_tokens"],
@@ -226,7 +228,11 @@ def test_a_reload_mid_run_resumes_and_draws_nothing_twice(page: Page, hx: Stack)
     expect(page.locator(".turn")).to_have_count(1, timeout=WAIT_MS)
     assert page.locator("#cost").is_hidden()  # the run is still going
     page.reload()
+    # Resumed: the question it answers shown, and no other ask until it ends.
+    expect(page.locator("#asked")).to_have_text(MOSAIC.question)
+    expect(page.locator("#ask")).to_be_disabled()
     drawn_once(page, hx)
+    expect(page.locator("#ask")).to_be_enabled()
 
 
 def test_a_dropped_connection_resumes_after_the_last_event_drawn(
@@ -324,6 +330,7 @@ def test_the_apis_errors_are_shown_in_words(page: Page, hx: Stack) -> None:
     save_key(page, hx.keys[1])
     ask(page, TOO_LARGE)
     expect(page.locator("#error")).to_contain_text("the limit is 150,000")
+    expect(page.locator("#cancel")).to_be_disabled()  # nothing runs: nothing to cancel
     save_key(page, hx.keys[2])
     page.set_input_files("#image-file", str(HERE / MOSAIC.file))
     page.fill("#question", MOSAIC.question)

@@ -158,3 +158,9 @@ class RunInfo(BaseModel):
     """Unix times (seconds) by the Redis server's clock."""
     cancel_requested: bool = False
     result: RunResult | None = None
+
+    @property
+    def asked(self) -> str:
+        """The question as its client asked it: the gateway keeps it in the metadata
+        (`question`) when the run asks it with a session's earlier exchanges."""
+        return self.request.metadata.get("question", self.request.question)

@@ -70,6 +70,8 @@ class AskResponse(BaseModel):
     id: str
     session_id: str | None = None
     status: RunStatus
+    question: str | None = None
+    """As the client asked it."""
     answer: str | None = None
     error: str | None = None
     usage: Usage | None = None
@@ -81,9 +83,8 @@ class AskResponse(BaseModel):
 
     @classmethod
     def of(cls, info: RunInfo, *, trajectory: bool = False) -> "AskResponse":
-        response = cls(
-            id=info.id, session_id=info.request.metadata.get("session_id"), status=info.status
-        )
+        session_id = info.request.metadata.get("session_id")
+        response = cls(id=info.id, session_id=session_id, status=info.status, question=info.asked)
         if info.result is not None:
             response.finish(info.result, trajectory=trajectory)
         return response

@@ -210,12 +210,6 @@ class Gateway:
             reason="recording",
         )
 
-    @staticmethod
-    def question(info: RunInfo) -> str:
-        """The run's question as the client asked it (a follow-up's run asks it with the
-        session's earlier exchanges)."""
-        return info.request.metadata.get("question", info.request.question)
-
     async def info(self, key_id: str, run_id: str) -> RunInfo:
         try:
             info = await self._runs.get(run_id)

@@ -39,7 +39,7 @@ async def recent(
             RunListItem(
                 id=info.id,
                 status=info.status,
-                question=gateway.question(info)[:LISTED_CHARS],
+                question=info.asked[:LISTED_CHARS],
                 session_id=info.request.metadata.get("session_id"),
                 created_at=info.created_at,
                 finished_at=info.finished_at,

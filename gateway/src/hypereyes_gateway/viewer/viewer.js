@@ -80,12 +80,13 @@ async function* frames(reader) {
 
 // ---------------------------------------------------------------- following a run
 
-function newRun(id, stop = new AbortController()) {
+function newRun(id, stop = new AbortController(), question = null) {
   run?.stop.abort();
   forgetImages();
   run = { id, last: null, seen: new Set(), stop, turns: new Map(), cached: null, ended: false };
   history.replaceState(null, "", `#run=${encodeURIComponent(id)}`);
-  for (const part of ["error", "answer", "cost"]) $(part).hidden = true;
+  for (const part of ["error", "answer", "cost", "asked"]) $(part).hidden = true;
+  if (question !== null) shown(question);
   $("turns").replaceChildren();
   $("cancel").disabled = false;
   if (matchMedia("(max-width: 50rem)").matches) $("run").scrollIntoView(); // a phone: the form is above
@@ -144,8 +145,15 @@ async function follow(current, response = null) {
   }
 }
 
+// The question the run on screen answers, above it.
+function shown(question) {
+  $("asked").textContent = question;
+  $("asked").hidden = !question;
+}
+
 async function ask(submit) {
   submit.preventDefault();
+  $("error").hidden = true; // what went wrong before is not this ask's
   if (!apiKey()) return failed("Enter an API key first (it stays in this browser).");
   const question = $("question").value.trim();
   if (!question) return failed("Type a question.");
@@ -175,7 +183,7 @@ async function ask(submit) {
   try {
     const response = await api("/v1/ask", { method: "POST", ...init, signal: stop.signal });
     if (!response.ok) return failed(await problem(response));
-    const current = newRun(response.headers.get("X-Run-Id"), stop);
+    const current = newRun(response.headers.get("X-Run-Id"), stop, question);
     unpick(); // the image is the session's now: a follow-up asks about it again
     await follow(current, response);
   } catch (error) {
@@ -187,13 +195,21 @@ async function ask(submit) {
 }
 
 async function open(id) {
+  $("error").hidden = true;
   if (!apiKey()) return failed("Enter an API key first (it stays in this browser).");
   const current = newRun(id);
   status(`opening ${id}…`);
+  api(`/v1/runs/${encodeURIComponent(id)}`, { signal: current.stop.signal })
+    .then((response) => (response.ok ? response.json() : null))
+    .then((found) => found && current === run && shown(found.question || ""))
+    .catch(() => {}); // the run's events say what went wrong, if anything did
+  busy(true); // one run at a time on screen, as when it was asked here
   try {
     await follow(current);
   } catch (error) {
     failed(`The gateway can't be reached (${error.message}).`);
+  } finally {
+    if (current === run) busy(false);
   }
 }
 
@@ -384,6 +400,7 @@ function finished(data) {
     session = data.session_id;
     $("follow-up-label").hidden = false;
   }
+  if (data.question && $("asked").hidden) shown(data.question);
   if (data.answer && $("answer").hidden) answer(data.answer);
   if (data.error && data.status !== "cancelled" && $("error").hidden) failed(data.error);
   status(`finished: ${data.status}`);
@@ -448,6 +465,7 @@ function status(text) {
 function failed(message) {
   $("error").textContent = message;
   $("error").hidden = false;
+  $("cancel").disabled = true; // nothing left to cancel: it ended, or never started
   status("");
 }
 

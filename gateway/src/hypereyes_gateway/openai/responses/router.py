@@ -150,7 +150,7 @@ async def input_items(
         }
         for n in range(len(info.request.images))
     ]
-    text = {"type": "input_text", "text": gateway.question(info)}
+    text = {"type": "input_text", "text": info.asked}
     item_id = "msg_in_" + info.id.removeprefix("run_")
     item: dict[str, Any] = {"id": item_id, "type": "message", "role": "user"}
     item |= {"status": "completed", "content": [text, *images]}
