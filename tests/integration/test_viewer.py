@@ -171,6 +171,11 @@ def test_a_run_is_drawn_box_by_box_with_its_crops_results_answer_and_cost(
     for field, value in expected.items():
         expect(page.locator(f"#cost dd[data-field='{field}']")).to_have_text(str(value))
     expect(page.locator(".turn")).to_have_count(len(info["trajectory"]))
+    with page.expect_download() as downloading:  # the run, as the API has it
+        page.click("#download")
+    saved = downloading.value
+    assert saved.suggested_filename == f"{info['id']}.json"
+    assert json.loads(Path(saved.path()).read_text()) == info
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=ARTIFACTS / "finished-run.png", full_page=True)
     page.set_viewport_size({"width": 390, "height": 844})  # a phone: nothing wider than it

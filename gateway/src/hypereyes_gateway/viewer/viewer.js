@@ -85,7 +85,7 @@ function newRun(id, stop = new AbortController(), question = null) {
   forgetImages();
   run = { id, last: null, seen: new Set(), stop, turns: new Map(), cached: null, ended: false };
   history.replaceState(null, "", `#run=${encodeURIComponent(id)}`);
-  for (const part of ["error", "answer", "cost", "asked"]) $(part).hidden = true;
+  for (const part of ["error", "answer", "cost", "asked", "downloads"]) $(part).hidden = true;
   if (question !== null) shown(question);
   $("turns").replaceChildren();
   $("cancel").disabled = false;
@@ -423,6 +423,22 @@ function finished(data) {
   $("cost").replaceChildren(...fields.map(([name, label, value]) =>
     el("div", {}, el("dt", {}, label), el("dd", { "data-field": name }, String(value ?? "—")))));
   $("cost").hidden = false;
+  $("downloads").hidden = false;
+}
+
+// The run as `GET /v1/runs/{id}?trajectory=true` has it, saved as a file (fetched with
+// the key: a plain link could not send it).
+async function download() {
+  if (run === null) return;
+  const id = run.id;
+  const response = await api(`/v1/runs/${encodeURIComponent(id)}?trajectory=true`);
+  if (!response.ok) return failed(await problem(response));
+  const url = URL.createObjectURL(await response.blob());
+  const link = el("a", { href: url, download: `${id}.json` });
+  document.body.append(link);
+  link.click();
+  link.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 1000);
 }
 
 // ---------------------------------------------------------------- images of a run
@@ -538,6 +554,7 @@ function start() {
   $("ask-form").addEventListener("submit", ask);
   $("cancel").addEventListener("click", cancel);
   $("refresh").addEventListener("click", recent);
+  $("download").addEventListener("click", download);
   $("open-form").addEventListener("submit", (submit) => {
     submit.preventDefault();
     const id = $("run-id").value.trim();
