@@ -180,6 +180,8 @@ def test_a_run_is_drawn_box_by_box_with_its_crops_results_answer_and_cost(
     page.screenshot(path=ARTIFACTS / "finished-run.png", full_page=True)
     page.set_viewport_size({"width": 390, "height": 844})  # a phone: nothing wider than it
     assert page.evaluate("document.documentElement.scrollWidth") <= 390
+    ran, listed = (page.locator(s).bounding_box() for s in ("#run", "#recent"))
+    assert ran is not None and listed is not None and ran["y"] < listed["y"]  # the run first
     page.screenshot(path=ARTIFACTS / "finished-run-phone.png", full_page=True)
     page.set_viewport_size({"width": 1280, "height": 900})
 
