@@ -180,8 +180,8 @@ def test_a_run_is_drawn_box_by_box_with_its_crops_results_answer_and_cost(
     page.screenshot(path=ARTIFACTS / "finished-run.png", full_page=True)
     page.set_viewport_size({"width": 390, "height": 844})  # a phone: nothing wider than it
     assert page.evaluate("document.documentElement.scrollWidth") <= 390
-    ran, listed = (page.locator(s).bounding_box() for s in ("#run", "#recent"))
-    assert ran is not None and listed is not None and ran["y"] < listed["y"]  # the run first
+    ran, recents = (page.locator(s).bounding_box() for s in ("#run", "#recent"))
+    assert ran is not None and recents is not None and ran["y"] < recents["y"]  # the run first
     page.screenshot(path=ARTIFACTS / "finished-run-phone.png", full_page=True)
     page.set_viewport_size({"width": 1280, "height": 900})
 
@@ -301,6 +301,24 @@ def test_an_image_dropped_or_pasted_is_picked_and_a_url_is_asked_within_its_budg
     assert len(info["trajectory"]) == 2  # the heuristic answers at its third turn
     expect(page.locator(".turn")).to_have_count(2)
     expect(page.locator("#status")).to_have_text(f"finished: {info['status']}")
+
+
+def test_a_file_that_is_no_image_is_refused_and_ask_says_so_before_asking_without_one(
+    page: Page, hx: Stack, tmp_path: Path
+) -> None:
+    save_key(page, hx.keys[0])
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a picture")
+    page.set_input_files("#image-file", str(notes))
+    expect(page.locator("#error")).to_have_text("notes.txt is not an image: nothing is attached.")
+    page.fill("#question", MOSAIC.question)
+    page.click("#ask")
+    expect(page.locator("#error")).to_contain_text("Ask again to ask without an image")
+    assert run_id_of(page) in ("None", "")  # nothing was asked
+    page.click("#ask")  # told once: now it asks, with no image
+    expect(page.locator("#status")).to_contain_text("finished", timeout=WAIT_MS)
+    info, _ = the_run(hx, run_id_of(page))
+    assert info["images"] == 0
 
 
 def test_a_follow_up_reuses_the_sessions_image_and_cancel_ends_a_run(page: Page, hx: Stack) -> None:

@@ -10,6 +10,7 @@ const $ = (id) => document.getElementById(id);
 let run = null; // the run on screen: its id, the events drawn, the way to stop following it
 let session = null; // the session of the last run, for a follow-up
 let picked = null; // the image file picked, dropped or pasted
+let refused = null; // the name of a file just refused as no image: the next Ask says so
 
 // ---------------------------------------------------------------- the API
 
@@ -157,6 +158,12 @@ async function ask(submit) {
   if (!apiKey()) return failed("Enter an API key first (it stays in this browser).");
   const question = $("question").value.trim();
   if (!question) return failed("Type a question.");
+  if (refused !== null) {
+    // Never a text-only question by surprise: once told, a second Ask asks it so.
+    const name = refused;
+    refused = null;
+    return failed(`${name} is not an image, so none is attached: Ask again to ask without an image, or choose an image.`);
+  }
   const options = { stream: true };
   for (const [id, name] of [["max-turns", "max_turns"], ["max-tool-calls", "max_tool_calls"], ["timeout-s", "timeout_s"]]) {
     if ($(id).value !== "") options[name] = Number($(id).value);
@@ -491,7 +498,12 @@ function busy(on) {
 
 function pick(file) {
   if (!file) return;
-  if (!file.type.startsWith("image/")) return failed(`${file.name || "That file"} is not an image.`);
+  if (!file.type.startsWith("image/")) {
+    unpick();
+    refused = file.name || "That file";
+    return failed(`${refused} is not an image: nothing is attached.`);
+  }
+  refused = null;
   picked = file;
   $("image-url").value = "";
   const preview = $("preview");
@@ -503,6 +515,7 @@ function pick(file) {
 
 function unpick() {
   picked = null;
+  refused = null;
   $("image-file").value = "";
   $("image-url").value = "";
   $("preview").hidden = true;
