@@ -303,6 +303,19 @@ def test_an_image_dropped_or_pasted_is_picked_and_a_url_is_asked_within_its_budg
     expect(page.locator("#status")).to_have_text(f"finished: {info['status']}")
 
 
+def test_a_question_too_long_is_said_so_as_it_is_typed_and_not_asked(page: Page) -> None:
+    page.fill("#question", "x" * 4001)  # the gateway's default limit is 4,000
+    expect(page.locator("#question-length")).to_have_text(
+        "4,001 characters: this gateway takes at most 4,000"
+    )
+    expect(page.locator("#ask")).to_be_disabled()
+    page.fill("#question", "x" * 3500)
+    expect(page.locator("#question-length")).to_have_text("3,500 of 4,000 characters")
+    expect(page.locator("#ask")).to_be_enabled()
+    page.fill("#question", "Who is this?")
+    expect(page.locator("#question-length")).to_have_text("")
+
+
 def test_a_file_that_is_no_image_is_refused_and_ask_says_so_before_asking_without_one(
     page: Page, hx: Stack, tmp_path: Path
 ) -> None:

@@ -8,6 +8,7 @@ from importlib import resources
 
 from fastapi import APIRouter, Response
 
+from hypereyes_gateway.deps import AppParts
 from hypereyes_gateway.errors import ApiError
 
 router = APIRouter(include_in_schema=False)
@@ -35,8 +36,11 @@ _FILES = {
 
 
 @router.get("/")
-async def page() -> Response:
-    return _file("index.html")
+async def page(app: AppParts) -> Response:
+    """The page, told this gateway's limit on a question's length (it counts as you type)."""
+    limit = str(app.settings.GATEWAY_MAX_QUESTION_CHARS).encode()
+    body = _FILES["index.html"].replace(b"{{max_question_chars}}", limit)
+    return Response(body, media_type=_MEDIA_TYPES["index.html"], headers=HEADERS)
 
 
 @router.get("/favicon.ico")

@@ -493,7 +493,8 @@ function failed(message) {
 }
 
 function busy(on) {
-  $("ask").disabled = on;
+  $("ask").dataset.busy = on ? "yes" : "";
+  $("ask").disabled = on || $("ask").dataset.tooLong === "yes";
 }
 
 function pick(file) {
@@ -534,6 +535,20 @@ async function recent() {
   }));
 }
 
+// The question's length against this gateway's limit, as it is typed: a question too
+// long is said so here, and not asked, rather than refused after the submit.
+function counted() {
+  const limit = Number($("question").dataset.maxChars) || Infinity;
+  const length = [...$("question").value.trim()].length; // characters, as the gateway counts
+  const over = length > limit;
+  $("question-length").textContent = over
+    ? `${length.toLocaleString()} characters: this gateway takes at most ${limit.toLocaleString()}`
+    : length > limit * 0.8 ? `${length.toLocaleString()} of ${limit.toLocaleString()} characters` : "";
+  $("question-length").classList.toggle("failed", over);
+  $("ask").dataset.tooLong = over ? "yes" : "";
+  $("ask").disabled = over || $("ask").dataset.busy === "yes";
+}
+
 // A key is kept only once the gateway has accepted it (`GET /v1/models`: authenticated,
 // and it costs nothing), so a mistyped one is told at once, not at the next ask.
 async function saveKey(submit) {
@@ -565,6 +580,7 @@ function start() {
   $("api-key").value = apiKey();
   $("key-form").addEventListener("submit", saveKey);
   $("ask-form").addEventListener("submit", ask);
+  $("question").addEventListener("input", counted);
   $("cancel").addEventListener("click", cancel);
   $("refresh").addEventListener("click", recent);
   $("download").addEventListener("click", download);
