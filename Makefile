@@ -70,7 +70,7 @@ test-slow: env
 	.venv/bin/python -m pytest -m slow $(PYTEST_ARGS)
 
 # The suite under coverage.py, the services' child processes included; the report per file.
-coverage: env prometheus chromium
+coverage: env prometheus chromium $(K6)
 	rm -rf .coverage-data && mkdir -p .coverage-data
 	.venv/bin/coverage run -m pytest $(PYTEST_ARGS); status=$$?; \
 	  .venv/bin/coverage combine -q && .venv/bin/coverage report $(COVERAGE_ARGS); exit $$status

@@ -534,15 +534,17 @@ async def test_a_run_that_takes_down_every_worker_fails_alone_and_the_runs_besid
     assert [r.status for r in others] == ["completed"] * 2, [r.error for r in others]
     assert all(r.answer == "A telescope." for r in others)
     for run_id, result in zip(innocents, others, strict=True):
-        # Each died beside it twice, with no turn done, then went on; its time queued
-        # ended when a worker first started it (not at the take-overs). A worker killed
-        # the moment it took the poison may die before it records taking this one too,
-        # so a middle start can be missing from the stream, never from the count.
+        # Each died beside it (once or twice: as the workers happen to take the runs), with
+        # no turn done, then went on; its time queued ended when a worker first started it
+        # (not at the take-overs). A worker killed the moment it took the poison may die
+        # before it records taking this one too, so a middle start can be missing from the
+        # stream, never from the count: the last start is the one that finished it.
         started = [e.data for e in await collect(client, run_id) if isinstance(e.data, RunStarted)]
-        assert (started[0].attempt, started[-1].attempt) == (1, 3)
+        attempts = [s.attempt for s in started]
+        assert attempts[0] == 1 and attempts == sorted(set(attempts))
         assert all(s.turn == 0 for s in started)
         info = await client.get(run_id)
-        assert info.attempts == 3
+        assert attempts[-1] == info.attempts and 2 <= info.attempts <= 3
         assert info.started_at is not None
         queued_ms = round((info.started_at - info.created_at) * 1000, 3)
         assert result.latency_ms.queue_ms == pytest.approx(queued_ms, abs=0.01)
