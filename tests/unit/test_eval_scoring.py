@@ -129,5 +129,8 @@ def test_a_comparison_names_its_runs_and_says_when_nothing_flipped() -> None:
     assert NO_FLIP in text and "| item |" not in text  # no empty table
     page = html.page(before, other=after, names=names)
     assert "<th>before.jsonl − new.jsonl</th>" in page and f"<p>{NO_FLIP}</p>" in page
+    # A phone's width: scaled to the screen, the tables scroll in their boxes.
+    assert '<meta name="viewport" content="width=device-width, initial-scale=1">' in page
+    assert page.count('<div class="wide"><table>') == page.count("<table>") == 2
     flipped = markdown(before, other=[record("1", correct=False), record("2")], names=names)
     assert "| 1 | new.jsonl |" in flipped and "| 2 | before.jsonl |" in flipped

@@ -37,6 +37,9 @@ th, td { border-bottom: 1px solid #ddd; padding: .3rem .7rem; text-align: right 
 th:first-child, td:first-child { text-align: left }
 td.text { text-align: left; max-width: 30rem }
 .plots { display: flex; flex-wrap: wrap; gap: 1rem }
+.plots img { max-width: 100%; height: auto }
+.wide { overflow-x: auto }
+@media (max-width: 40rem) { body { margin: 1rem; font-size: 14px } }
 .plots img { width: 23rem; border: 1px solid #eee }
 """
 
@@ -51,13 +54,15 @@ def _png(figure: Figure) -> str:
 def _label(
     axes: Axes, title: str, x: str, y: str | None, runs: Sequence[tuple[str, object]]
 ) -> None:
-    """Title and axes; a legend when there is more than one run to tell apart."""
+    """Title and axes; a legend when there is more than one run to tell apart, under the
+    plot (inside, it covered bars and points)."""
     axes.set_title(title)
     axes.set_xlabel(x)
     if y is not None:
         axes.set_ylabel(y)
     if len(runs) > 1:
-        axes.legend()
+        below = (0.5, -0.18 if x else -0.1)
+        axes.legend(loc="upper center", bbox_to_anchor=below, ncols=len(runs), frameon=False)
 
 
 def _accuracy_vs_tokens(runs: Sequence[tuple[str, Sequence[Record]]]) -> str:
@@ -130,7 +135,8 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str | None]]) -> str:
     body = "".join(
         "<tr>" + "".join(f"<td>{html.escape(v or '–')}</td>" for v in r) + "</tr>" for r in rows
     )
-    return f"<table><tr>{head}</tr>{body}</table>"
+    # In a box of its own that scrolls: a long question widens the table, not the page.
+    return f'<div class="wide"><table><tr>{head}</tr>{body}</table></div>'
 
 
 def page(
@@ -159,6 +165,7 @@ def page(
     parts.append(f'<h2>Plots</h2><div class="plots">{images}</div>')
     return (
         '<!doctype html><html lang="en"><meta charset="utf-8">'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">'
         f"<title>{html.escape(describe(results))}</title><style>{_STYLE}</style>"
         f"<body>{''.join(parts)}</body></html>\n"
     )
