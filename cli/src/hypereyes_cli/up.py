@@ -25,9 +25,9 @@ from pathlib import Path
 from types import FrameType
 from urllib.parse import urlsplit, urlunsplit
 
-from hypereyes_harness.procs import Service
-from hypereyes_harness.stack import GATEWAY, POLICY, SEARCH, WORKER, StackSpec, start
+from hypereyes_harness.procs import GATEWAY, POLICY, SEARCH, WORKER, Service
 from hypereyes_harness.stack import Ports as StackPorts
+from hypereyes_harness.stack import StackSpec, start
 from hypereyes_harness.supervisor import (
     Process,
     port_is_free,

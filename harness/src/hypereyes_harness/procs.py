@@ -51,6 +51,17 @@ def start_fake_judge() -> tuple[Process, str]:
     return proc, url
 
 
+SEARCH, POLICY, WORKER, GATEWAY = "search-adapter", "policy-sim", "orchestrator", "gateway"
+"""Each service by its compose name, which its processes and its Prometheus jobs carry."""
+MODULES = {
+    SEARCH: "hypereyes_search",
+    POLICY: "hypereyes_policy_sim",
+    WORKER: "hypereyes_orchestrator",
+    GATEWAY: "hypereyes_gateway",
+}
+"""What `python -m` runs for each."""
+
+
 @dataclass(frozen=True)
 class Service:
     """One process of a service as it is started: `python -m module --host H --port P`,
@@ -91,15 +102,15 @@ class Service:
 
 
 def start_service(
-    name: str,
-    module: str,
+    kind: str,
     ready: str,
     env: dict[str, str],
     port: int | None = None,
     log_dir: Path | None = None,
 ) -> tuple[Process, str]:
-    """One service as a child process, on `port` (default: a free one), once healthy."""
-    service = Service(name, module, ready, port or free_port(), env)
+    """One service as a child process, on `port` (default: a free one), once `ready`
+    answers."""
+    service = Service(kind, MODULES[kind], ready, port or free_port(), env)
     return service.start(log_dir), service.url
 
 
@@ -116,7 +127,7 @@ def start_search_adapter(
         "PUBLIC_BASE_URL": f"http://127.0.0.1:{public}",
         **env,
     }
-    proc, url = start_service("search-adapter", "hypereyes_search", "/readyz", env, port, log_dir)
+    proc, url = start_service(SEARCH, "/readyz", env, port, log_dir)
     PUBLIC_URLS[url] = f"http://127.0.0.1:{public}"
     return proc, url
 
@@ -128,21 +139,21 @@ PUBLIC_URLS: dict[str, str] = {}
 def start_policy_sim(
     env: dict[str, str], port: int | None = None, log_dir: Path | None = None
 ) -> tuple[Process, str]:
-    return start_service("policy-sim", "hypereyes_policy_sim", "/health", env, port, log_dir)
+    return start_service(POLICY, "/health", env, port, log_dir)
 
 
 def start_worker(
     env: dict[str, str], port: int | None = None, log_dir: Path | None = None
 ) -> tuple[Process, str]:
     """An orchestrator worker; `env` needs REDIS_URL, POLICY_URL and SEARCH_URL."""
-    return start_service("orchestrator", "hypereyes_orchestrator", "/readyz", env, port, log_dir)
+    return start_service(WORKER, "/readyz", env, port, log_dir)
 
 
 def start_gateway(
     env: dict[str, str], port: int | None = None, log_dir: Path | None = None
 ) -> tuple[Process, str]:
     """The gateway; `env` needs REDIS_URL and HYPEREYES_API_KEYS."""
-    return start_service("gateway", "hypereyes_gateway", "/healthz", env, port, log_dir)
+    return start_service(GATEWAY, "/healthz", env, port, log_dir)
 
 
 TEARDOWN_GRACE_S = 2.0

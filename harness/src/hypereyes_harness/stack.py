@@ -16,17 +16,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hypereyes_gateway.auth import digest, key_id
-from hypereyes_harness.procs import ROOT, TEARDOWN_GRACE_S, Service, start_all
+from hypereyes_harness.procs import (
+    GATEWAY,
+    MODULES,
+    POLICY,
+    ROOT,
+    SEARCH,
+    TEARDOWN_GRACE_S,
+    WORKER,
+    Service,
+    start_all,
+)
 from hypereyes_harness.supervisor import Process, free_port, free_ports, redis_server, stop_all
 
-SEARCH, POLICY, WORKER, GATEWAY = "search-adapter", "policy-sim", "orchestrator", "gateway"
-"""Each service by its compose name, which its processes and its Prometheus jobs carry."""
-_MODULES = {
-    SEARCH: ("hypereyes_search", "/readyz"),
-    POLICY: ("hypereyes_policy_sim", "/health"),
-    WORKER: ("hypereyes_orchestrator", "/readyz"),
-    GATEWAY: ("hypereyes_gateway", "/readyz"),
-}
+_READY = {SEARCH: "/readyz", POLICY: "/health", WORKER: "/readyz", GATEWAY: "/readyz"}
+"""What a stack waits on for each: a gateway ready to serve (a worker alive), where a
+gateway started alone (`start_gateway`) is waited on until it answers at all."""
 
 
 @dataclass(frozen=True)
@@ -78,9 +83,8 @@ class StackSpec:
         return f"http://{self.host}:{port}"
 
     def _service(self, kind: str, i: int, count: int, port: int, env: Mapping[str, str]) -> Service:
-        module, ready = _MODULES[kind]
         replica = None if count == 1 else i + 1
-        return Service(kind, module, ready, port, env, self.host, replica=replica)
+        return Service(kind, MODULES[kind], _READY[kind], port, env, self.host, replica=replica)
 
     @property
     def adapters(self) -> list[Service]:
